@@ -1,0 +1,10 @@
+seed: 0
+max_steps: 20
+batch_size: 4
+eval_every: 10
+checkpoint_every: 10
+lr: 1.0e-3
+warmup_steps: 2
+weight_decay: 0.0
+grad_clip: 1.0
+ema_decay: 0.9

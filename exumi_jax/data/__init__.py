@@ -1,0 +1,1 @@
+"""Episode schema, dataset store, tactile processing, synthetic play data."""

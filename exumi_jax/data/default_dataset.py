@@ -1,0 +1,69 @@
+"""The dataset config shared by the training entry points, and the built-in default dataset.
+
+With ``data.path`` unset, the synthetic default is generated once into a cache directory
+keyed by the generator settings and version, and reused afterwards. Generation writes into a
+temporary directory that is renamed into place when complete, so an interrupted run never
+leaves a half-written cache entry behind.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+from exumi_jax.data.synthetic import GENERATOR_VERSION, SyntheticConfig, generate_dataset
+
+__all__ = ["DataConfig", "resolve_dataset", "default_cache_dir"]
+
+
+def default_cache_dir() -> str:
+    return os.environ.get("EXUMI_CACHE", str(Path.home() / ".cache" / "exumi_jax"))
+
+
+@dataclass
+class DataConfig:
+    """Where the training data comes from.
+
+    Attributes:
+      path: an existing dataset (``.zarr`` directory or ``.zarr.zip``); empty = the synthetic
+        default described by ``synthetic``, generated once into ``cache_dir``.
+      cache_dir: where generated defaults are kept (``$EXUMI_CACHE`` or ``~/.cache/exumi_jax``).
+      synthetic: the generator settings of the default.
+    """
+
+    path: str = ""
+    cache_dir: str = ""
+    synthetic: SyntheticConfig = field(default_factory=SyntheticConfig)
+
+
+def _cache_key(cfg: SyntheticConfig) -> str:
+    blob = json.dumps({"v": GENERATOR_VERSION, **asdict(cfg)}, sort_keys=True)
+    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+def resolve_dataset(cfg: DataConfig, progress: bool = True) -> Path:
+    """The dataset path to train on: ``cfg.path``, or the cached (generated if needed) default."""
+    if cfg.path:
+        path = Path(cfg.path).expanduser()
+        if not path.exists():
+            raise FileNotFoundError(f"data.path {path} does not exist")
+        return path
+    root = Path(cfg.cache_dir or default_cache_dir()).expanduser()
+    syn = cfg.synthetic
+    path = root / f"synthetic_{syn.mode}_{syn.resolution}px_{syn.episodes}ep_{_cache_key(syn)}.zarr"
+    if path.exists():
+        return path
+    root.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + f".partial-{os.getpid()}")
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    generate_dataset(tmp, syn, progress=progress)
+    try:
+        os.replace(tmp, path)
+    except OSError:  # another process finished first: keep theirs
+        shutil.rmtree(tmp, ignore_errors=True)
+    return path

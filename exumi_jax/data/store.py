@@ -1,0 +1,313 @@
+"""The on-disk dataset: a UMI-style replay buffer in zarr (v2 layout).
+
+Layout (the one UMI and the official exUMI pipeline read and write)::
+
+    <root>/
+      data/<key>            arrays concatenated over episodes along axis 0
+      meta/episode_ends     int64 (E,), exclusive cumulative ends
+      .zattrs               calibration, frame rate, provenance, format version
+
+Writes are append-only and crash-safe: an episode's frames are written first and
+``meta/episode_ends`` is extended last, so it is the commit point. zarr's directory store
+writes every chunk through a temporary file and an atomic rename, so a crash leaves committed
+frames intact; frames past the last committed end are ignored when reading and truncated
+before the next append. Image arrays are chunked one frame per chunk (random access to any
+frame costs one chunk decode); they are compressed with Blosc-LZ4, which decodes at memory
+speed (see ``benchmarks/store_read.py``).
+
+Reading also accepts ``.zarr.zip`` files (``zarr.ZipStore``) and stores written by other
+tools, including JPEG-XL-compressed images (the ``imagecodecs`` codecs are registered here).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+from collections.abc import Iterable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numcodecs
+import numpy as np
+import zarr
+
+from exumi_jax.data.schema import IMAGE_KEYS, validate_episode
+
+__all__ = ["DatasetStore", "StoreError", "open_dataset", "create_dataset", "FORMAT_VERSION"]
+
+log = logging.getLogger(__name__)
+
+FORMAT_VERSION = 1
+LOWDIM_CHUNK = 4096
+
+try:  # JPEG-XL and friends, as used by UMI datasets. Optional at import, required to decode.
+    from imagecodecs.numcodecs import register_codecs as _register_imagecodecs
+
+    _register_imagecodecs()
+except ImportError:  # pragma: no cover - imagecodecs is a pinned dependency
+    pass
+
+
+class StoreError(RuntimeError):
+    """The dataset store is missing, truncated or inconsistent; the message names the path."""
+
+
+def default_compressor() -> numcodecs.abc.Codec:
+    return numcodecs.Blosc(cname="lz4", clevel=5, shuffle=numcodecs.Blosc.NOSHUFFLE)
+
+
+def _jsonable(value: Any) -> Any:
+    """Make attrs JSON-safe (numpy scalars/arrays -> python), so zarr can store them."""
+    return json.loads(json.dumps(value, default=lambda o: np.asarray(o).tolist()))
+
+
+class DatasetStore:
+    """A replay-buffer dataset. Use :func:`open_dataset` / :func:`create_dataset`.
+
+    Attributes:
+      path: where it lives.
+      num_episodes: committed episodes.
+      num_frames: committed frames (all episodes).
+    """
+
+    def __init__(self, root: zarr.Group, path: Path, store: Any, writable: bool):
+        self._root = root
+        self.path = path
+        self._store = store
+        self.writable = writable
+        if "meta" not in root or "episode_ends" not in root["meta"]:
+            raise StoreError(f"{path}: not a replay-buffer dataset (no meta/episode_ends)")
+        if "data" not in root:
+            raise StoreError(f"{path}: not a replay-buffer dataset (no data/ group)")
+        self._data = root["data"]
+        self._ends_arr = root["meta"]["episode_ends"]
+        self._ends = np.asarray(self._ends_arr[:], dtype=np.int64)
+        if len(self._ends) and (np.any(np.diff(self._ends) < 0) or self._ends[0] < 0):
+            raise StoreError(f"{path}: meta/episode_ends is not non-decreasing")
+        # Cache array handles: opening a zarr array re-reads its metadata.
+        self._arrays = {k: self._data[k] for k in self._data.array_keys()}
+        committed = int(self._ends[-1]) if len(self._ends) else 0
+        for key, arr in self._arrays.items():
+            if arr.shape[0] < committed:
+                raise StoreError(
+                    f"{path}: data/{key} has {arr.shape[0]} frames but meta/episode_ends "
+                    f"commits {committed}: the store is truncated"
+                )
+
+    # ------------------------------------------------------------------ properties
+    @property
+    def num_episodes(self) -> int:
+        return len(self._ends)
+
+    @property
+    def num_frames(self) -> int:
+        return int(self._ends[-1]) if len(self._ends) else 0
+
+    @property
+    def episode_ends(self) -> np.ndarray:
+        return self._ends.copy()
+
+    @property
+    def episode_lengths(self) -> np.ndarray:
+        return np.diff(np.concatenate([[0], self._ends]))
+
+    @property
+    def keys(self) -> list[str]:
+        return sorted(self._arrays)
+
+    @property
+    def attrs(self) -> dict[str, Any]:
+        return dict(self._root.attrs.asdict())
+
+    def frame_spec(self) -> dict[str, tuple[tuple[int, ...], np.dtype]]:
+        """key -> (per-frame shape, dtype) of what the store holds."""
+        return {k: (tuple(a.shape[1:]), a.dtype) for k, a in self._arrays.items()}
+
+    def array(self, key: str) -> zarr.Array:
+        """The raw zarr array for ``key`` (all episodes; only ``[:num_frames]`` is committed)."""
+        self._check_key(key)
+        return self._arrays[key]
+
+    def __len__(self) -> int:
+        return self.num_episodes
+
+    def __repr__(self) -> str:
+        return f"DatasetStore({str(self.path)!r}, episodes={self.num_episodes}, frames={self.num_frames})"
+
+    # ------------------------------------------------------------------ reading
+    def _check_key(self, key: str) -> None:
+        if key not in self._arrays:
+            raise KeyError(f"{self.path}: unknown key {key!r}; the store holds {self.keys}")
+
+    def _check_episode(self, i: int) -> int:
+        if not isinstance(i, int | np.integer):
+            raise TypeError(f"episode index must be an int, got {type(i).__name__}")
+        n = self.num_episodes
+        if not -n <= i < n:
+            raise IndexError(f"{self.path}: episode {i} out of range ({n} episodes)")
+        return int(i) % n
+
+    def episode_bounds(self, i: int) -> tuple[int, int]:
+        """Global ``[start, stop)`` frame range of episode ``i``."""
+        i = self._check_episode(i)
+        start = int(self._ends[i - 1]) if i > 0 else 0
+        return start, int(self._ends[i])
+
+    def episode_length(self, i: int) -> int:
+        start, stop = self.episode_bounds(i)
+        return stop - start
+
+    def frames(
+        self, i: int, start: int = 0, stop: int | None = None, keys: Iterable[str] | None = None
+    ) -> dict[str, np.ndarray]:
+        """Frames ``[start, stop)`` (episode-relative) of episode ``i`` for ``keys`` (default all)."""
+        e0, e1 = self.episode_bounds(i)
+        n = e1 - e0
+        stop = n if stop is None else stop
+        if not 0 <= start <= stop <= n:
+            raise IndexError(
+                f"{self.path}: frames [{start}, {stop}) outside episode {i} of length {n}"
+            )
+        keys = self.keys if keys is None else list(keys)
+        out = {}
+        for key in keys:
+            self._check_key(key)
+            out[key] = self._arrays[key][e0 + start : e0 + stop]
+        return out
+
+    def take(
+        self, i: int, indices: Sequence[int], keys: Iterable[str] | None = None
+    ) -> dict[str, np.ndarray]:
+        """Arbitrary (episode-relative) frame ``indices`` of episode ``i``, in the given order."""
+        e0, e1 = self.episode_bounds(i)
+        idx = np.asarray(indices, dtype=np.int64)
+        if idx.size and (idx.min() < 0 or idx.max() >= e1 - e0):
+            raise IndexError(
+                f"{self.path}: frame indices {idx.tolist()} outside episode {i} of length {e1 - e0}"
+            )
+        keys = self.keys if keys is None else list(keys)
+        out = {}
+        lo, hi = (int(idx.min()), int(idx.max()) + 1) if idx.size else (0, 0)
+        for key in keys:
+            self._check_key(key)
+            arr = self._arrays[key]
+            if key in IMAGE_KEYS or arr.ndim >= 3:
+                # one chunk per frame: read only the frames asked for
+                out[key] = np.stack([arr[e0 + int(j)] for j in idx]) if idx.size else arr[e0:e0]
+            else:
+                out[key] = arr[e0 + lo : e0 + hi][idx - lo]
+        return out
+
+    def episode(self, i: int, keys: Iterable[str] | None = None) -> dict[str, np.ndarray]:
+        """The whole episode ``i`` as ``dict[str, np.ndarray]``."""
+        return self.frames(i, 0, None, keys)
+
+    # ------------------------------------------------------------------ writing
+    def set_attrs(self, **attrs: Any) -> None:
+        """Merge dataset attributes (calibration, provenance, frame rate...)."""
+        self._require_writable()
+        self._root.attrs.update(_jsonable(attrs))
+
+    def _require_writable(self) -> None:
+        if not self.writable:
+            raise StoreError(f"{self.path}: opened read-only")
+
+    def append_episode(self, episode: dict[str, np.ndarray]) -> int:
+        """Validate and append one episode; returns its index.
+
+        The episode is checked completely before anything is written; then the frames are
+        written and finally ``meta/episode_ends`` is extended (the commit point).
+        """
+        self._require_writable()
+        where = f"episode {self.num_episodes} of {self.path}"
+        expected = self.frame_spec() if self._arrays else None
+        n = validate_episode(episode, where=where, expected=expected)
+        committed = self.num_frames
+        if not self._arrays:
+            for key, value in episode.items():
+                self._create_array(key, value)
+        for key, value in episode.items():
+            arr = self._arrays[key]
+            if arr.shape[0] != committed:
+                # leftovers of an interrupted append: they were never committed
+                log.warning(
+                    "%s: dropping %d uncommitted frames of data/%s",
+                    self.path,
+                    arr.shape[0] - committed,
+                    key,
+                )
+            arr.resize((committed + n,) + arr.shape[1:])
+            arr[committed:] = value
+        self._ends = np.append(self._ends, committed + n)
+        self._ends_arr.resize((len(self._ends),))
+        self._ends_arr[-1] = committed + n
+        return self.num_episodes - 1
+
+    def _create_array(self, key: str, value: np.ndarray) -> None:
+        frame_shape = value.shape[1:]
+        per_frame = key in IMAGE_KEYS or value.ndim >= 4
+        chunks = (1,) + frame_shape if per_frame else (LOWDIM_CHUNK,) + frame_shape
+        self._arrays[key] = self._data.create_dataset(
+            key,
+            shape=(0,) + frame_shape,
+            chunks=chunks,
+            dtype=value.dtype,
+            compressor=default_compressor(),
+        )
+
+    def close(self) -> None:
+        if hasattr(self._store, "close"):
+            self._store.close()
+
+    def __enter__(self) -> DatasetStore:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def _open_store(path: Path, mode: str) -> Any:
+    name = path.name
+    if name.endswith(".zip"):
+        if mode != "r":
+            raise StoreError(f"{path}: zip datasets are read-only here; write a directory store")
+        return zarr.storage.ZipStore(str(path), mode="r")
+    return zarr.storage.DirectoryStore(str(path))
+
+
+def open_dataset(path: str | os.PathLike, mode: str = "r") -> DatasetStore:
+    """Open an existing dataset (directory ``.zarr`` or ``.zarr.zip``).
+
+    ``mode="r"`` reads; ``mode="a"`` appends episodes. Raises ``FileNotFoundError`` when
+    nothing is at ``path`` and :class:`StoreError` when it is not a valid replay buffer.
+    """
+    path = Path(path)
+    if mode not in ("r", "a"):
+        raise ValueError(f"mode must be 'r' or 'a', got {mode!r}")
+    if not path.exists():
+        raise FileNotFoundError(f"no dataset at {path}")
+    store = _open_store(path, mode)
+    try:
+        root = zarr.open_group(store=store, mode="r" if mode == "r" else "r+")
+    except Exception as err:  # zarr raises several types for a broken group
+        raise StoreError(f"{path}: cannot open as a zarr group ({err})") from err
+    return DatasetStore(root, path, store, writable=mode == "a")
+
+
+def create_dataset(
+    path: str | os.PathLike, attrs: dict[str, Any] | None = None, overwrite: bool = False
+) -> DatasetStore:
+    """Create an empty dataset directory store at ``path`` and open it for appending."""
+    path = Path(path)
+    if path.exists() and not overwrite:
+        raise FileExistsError(f"{path} exists; pass overwrite=True to replace it")
+    store = zarr.storage.DirectoryStore(str(path))
+    root = zarr.group(store=store, overwrite=True)
+    root.require_group("data")
+    meta = root.require_group("meta")
+    meta.create_dataset(
+        "episode_ends", shape=(0,), chunks=(LOWDIM_CHUNK,), dtype=np.int64, compressor=None
+    )
+    root.attrs.update(_jsonable({"exumi_format_version": FORMAT_VERSION, **(attrs or {})}))
+    return DatasetStore(root, path, store, writable=True)

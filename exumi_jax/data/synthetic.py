@@ -1,0 +1,257 @@
+"""Synthetic play data: episodes rendered from simulated contact, written to a dataset store.
+
+One episode = one object on the table and a scripted play (or pick-and-place) session with it
+(:mod:`exumi_jax.data.play`). Each frame renders both 9DTact pads with the physical sensor
+model (:mod:`exumi_jax.data.sensor_model`) over the real reference frame, turns them into the
+3-channel representation, combines left|right into ``tactile_combined`` ``(R, R, 3)``, and
+renders the wrist camera (:mod:`exumi_jax.data.scene`). Ground-truth labels for probes:
+
+| key | shape | meaning |
+|---|---|---|
+| ``sim_normal_force`` | (N, 2) float32 | N, left and right pad |
+| ``sim_tangential_force`` | (N, 2, 2) float32 | N, per pad along its image (u, v) |
+| ``sim_contact_center`` | (N, 2, 2) float32 | normalised pad image (u, v) in [0, 1]; -1 = none |
+| ``sim_slip`` | (N,) bool | either pad slips |
+| ``sim_object_id`` | (N,) int32 | index into ``OBJECT_KINDS`` |
+
+The same seed gives byte-identical datasets: episode ``i`` draws from
+``np.random.default_rng([seed, i])`` only.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from exumi_jax import geometry
+from exumi_jax.assets import SENSOR_LEFT
+from exumi_jax.data import tactile
+from exumi_jax.data.play import PlaySimulator
+from exumi_jax.data.scene import OBJECT_KINDS, WristCamera, sample_object
+from exumi_jax.data.sensor_model import SensorModel
+from exumi_jax.data.store import create_dataset
+
+__all__ = [
+    "SyntheticConfig",
+    "EpisodeRenderer",
+    "generate_episode",
+    "generate_dataset",
+    "GENERATOR_VERSION",
+]
+
+GENERATOR_VERSION = "1"
+T0 = 1.7e9  # s, a plausible board-clock epoch for the first frame
+
+
+@dataclass
+class SyntheticConfig:
+    """Generator settings (validated; Hydra's ``make_synthetic`` config binds to these).
+
+    Attributes:
+      episodes: how many episodes.
+      seed: drives everything.
+      mode: ``play`` (contact-rich, > 60 % active frames) or ``task`` (< 10 %).
+      resolution: side of the square ``tactile_combined`` image, px (224 in the paper).
+      rgb_resolution: side of ``camera0_rgb``; 0 = same as ``resolution``.
+      fps: camera (= tactile) frame rate, Hz.
+      episode_seconds: target length of an episode, s (it ends when the last motion ends).
+      objects: object kinds to draw from (subset of ``OBJECT_KINDS``).
+      tactile_scale: ``scale`` of the 3-channel representation.
+      pixel_threshold: grey levels for the active-pixel measure.
+      share_threshold: share of active pixels (per pad) above which a frame is active.
+      calibration: a 9DTact sensor directory; empty = the shipped real sensor.
+    """
+
+    episodes: int = 8
+    seed: int = 0
+    mode: str = "play"
+    resolution: int = 224
+    rgb_resolution: int = 0
+    fps: float = 30.0
+    episode_seconds: float = 8.0
+    objects: list[str] = field(default_factory=lambda: list(OBJECT_KINDS))
+    tactile_scale: float = 7.0
+    pixel_threshold: float = 10.0
+    share_threshold: float = 0.01
+    calibration: str = ""
+
+    def __post_init__(self) -> None:
+        self.objects = list(self.objects)
+        problems = []
+        if self.episodes < 1:
+            problems.append(f"episodes must be >= 1, got {self.episodes}")
+        if self.mode not in ("play", "task"):
+            problems.append(f"mode must be 'play' or 'task', got {self.mode!r}")
+        if self.resolution < 8:
+            problems.append(f"resolution must be >= 8 px, got {self.resolution}")
+        if self.rgb_resolution < 0 or 0 < self.rgb_resolution < 8:
+            problems.append(f"rgb_resolution must be 0 or >= 8 px, got {self.rgb_resolution}")
+        if not 1 <= self.fps <= 240:
+            problems.append(f"fps must be in [1, 240] Hz, got {self.fps}")
+        if self.episode_seconds <= 0:
+            problems.append(f"episode_seconds must be > 0, got {self.episode_seconds}")
+        bad = [k for k in self.objects if k not in OBJECT_KINDS]
+        if bad or not self.objects:
+            problems.append(
+                f"objects must be a non-empty subset of {OBJECT_KINDS}, got {list(self.objects)}"
+            )
+        if problems:
+            raise ValueError("invalid synthetic config: " + "; ".join(problems))
+
+    @property
+    def rgb_side(self) -> int:
+        return self.rgb_resolution or self.resolution
+
+
+class EpisodeRenderer:
+    """Holds the two sensor models (left: the real calibration, right: its mirror with a small
+    gain difference) and renders episodes at the configured resolution."""
+
+    def __init__(self, cfg: SyntheticConfig):
+        self.cfg = cfg
+        self.calib = tactile.load_calibration(cfg.calibration or SENSOR_LEFT)
+        ch, cw = self.calib.crop_shape
+        # each pad is rendered at the output height; both side by side are then squeezed to R x R
+        pad_shape = (cfg.resolution, max(int(round(cfg.resolution * cw / ch)), 1))
+        self.left = SensorModel(self.calib, pad_shape, mirror=False, gain=1.0)
+        self.right = SensorModel(self.calib, pad_shape, mirror=True, gain=0.97)
+
+    def active(self, gray: np.ndarray, model: SensorModel) -> bool:
+        share = tactile.active_share(gray, model.reference(), self.cfg.pixel_threshold)
+        return share > self.cfg.share_threshold
+
+    def episode(self, index: int, show_progress: bool = False) -> dict[str, np.ndarray]:
+        """Episode ``index`` (deterministic for ``(seed, index)``), schema keys + ``sim_*``."""
+        cfg = self.cfg
+        rng = np.random.default_rng([cfg.seed, index])
+        kind = cfg.objects[int(rng.integers(len(cfg.objects)))]
+        obj = sample_object(rng, kind)
+        sim = PlaySimulator(obj, rng, fps=cfg.fps, duration=cfg.episode_seconds, mode=cfg.mode)
+        cam = WristCamera((cfg.rgb_side, cfg.rgb_side), rng=rng)
+        render_rng = np.random.default_rng([cfg.seed, index, 1])  # sensor / camera noise
+        out: dict[str, list] = {
+            k: []
+            for k in (
+                "camera0_rgb",
+                "tactile_combined",
+                "pos",
+                "rot",
+                "width",
+                "fn",
+                "ft",
+                "cc",
+                "slip",
+                "active",
+            )
+        }
+        for fs in sim.run():
+            reps, states = [], []
+            for model, contact in ((self.left, fs.contacts[0]), (self.right, fs.contacts[1])):
+                gray, state = model.render(contact, render_rng)
+                reps.append(tactile.representation(gray, model.reference(), cfg.tactile_scale))
+                states.append(state)
+                out["active"].append(self.active(gray, model))
+            sim.feedback(*states)
+            out["tactile_combined"].append(
+                tactile.combine(reps[0], reps[1], (cfg.resolution, cfg.resolution))
+            )
+            out["camera0_rgb"].append(
+                cam.render(
+                    fs.tcp_pos, fs.tcp_rot, fs.width, obj, fs.obj_pos, fs.obj_rot, render_rng
+                )
+            )
+            out["pos"].append(fs.tcp_pos)
+            out["rot"].append(fs.tcp_rot)
+            out["width"].append(fs.width)
+            out["fn"].append([s.normal_n for s in states])
+            out["ft"].append([s.tangential_n for s in states])
+            out["cc"].append([s.center_uv for s in states])
+            out["slip"].append(states[0].slip or states[1].slip)
+        n = len(out["pos"])
+        rot = np.stack(out["rot"])
+        quat = geometry.quat_continuity(geometry.mat_to_quat(rot))
+        # measurement noise of the real system: AR tracking jitter, encoder quantisation
+        pos = np.stack(out["pos"]) + render_rng.normal(0, 2e-4, size=(n, 3))
+        width = np.round(np.asarray(out["width"]) / 5e-5) * 5e-5
+        active = np.asarray(out["active"]).reshape(n, 2)
+        return {
+            "camera0_rgb": np.stack(out["camera0_rgb"]),
+            "tactile_combined": np.stack(out["tactile_combined"]),
+            "robot0_eef_pos": pos.astype(np.float32),
+            "robot0_eef_rot_axis_angle": geometry.quat_to_rotvec(quat).astype(np.float32),
+            "robot0_gripper_width": width.reshape(n, 1).astype(np.float32),
+            "timestamp": T0 + 3600.0 * index + np.arange(n, dtype=np.float64) / cfg.fps,
+            "sim_normal_force": np.asarray(out["fn"], np.float32),
+            "sim_tangential_force": np.asarray(out["ft"], np.float32),
+            "sim_contact_center": np.asarray(out["cc"], np.float32),
+            "sim_slip": np.asarray(out["slip"], bool),
+            "sim_object_id": np.full(n, obj.object_id, np.int32),
+            "sim_active": active.any(axis=1),
+        }
+
+    def attrs(self) -> dict:
+        cfg = self.cfg
+        return {
+            "source": "synthetic",
+            "generator_version": GENERATOR_VERSION,
+            "generator_config": asdict(cfg),
+            "fps": cfg.fps,
+            "object_kinds": list(OBJECT_KINDS),
+            "tactile": {
+                "representation": ["grey", "brighter", "darker"],
+                "scale": cfg.tactile_scale,
+                "pixel_threshold": cfg.pixel_threshold,
+                "share_threshold": cfg.share_threshold,
+                "layout": "left | right side by side, resized to resolution x resolution",
+                "calibration_left": self.calib.to_attrs(),
+                "calibration_right": "calibration_left mirrored horizontally, gain 0.97",
+            },
+        }
+
+
+def generate_episode(cfg: SyntheticConfig, index: int = 0) -> dict[str, np.ndarray]:
+    """Render one episode without writing it."""
+    return EpisodeRenderer(cfg).episode(index)
+
+
+def generate_dataset(
+    out: str | os.PathLike, cfg: SyntheticConfig, overwrite: bool = False, progress: bool = True
+) -> dict:
+    """Generate ``cfg.episodes`` episodes into a new store at ``out``; returns a summary dict.
+
+    The store is written to ``out`` episode by episode (append-only); the summary (frames,
+    active share, slip share, objects) is also stored in the dataset attributes.
+    """
+    out = Path(out)
+    renderer = EpisodeRenderer(cfg)
+    store = create_dataset(out, attrs=renderer.attrs(), overwrite=overwrite)
+    frames, active, slip, kinds = 0, 0, 0, []
+    bar = tqdm(
+        total=cfg.episodes, desc=f"synthetic {cfg.mode}", unit="episode", disable=not progress
+    )
+    for i in range(cfg.episodes):
+        ep = renderer.episode(i)
+        store.append_episode(ep)
+        frames += len(ep["timestamp"])
+        active += int(ep["sim_active"].sum())
+        slip += int(ep["sim_slip"].sum())
+        kinds.append(OBJECT_KINDS[int(ep["sim_object_id"][0])])
+        bar.update(1)
+        bar.set_postfix(frames=frames, active=f"{active / frames:.0%}")
+    bar.close()
+    summary = {
+        "path": str(out),
+        "episodes": cfg.episodes,
+        "frames": frames,
+        "active_share": active / frames,
+        "slip_share": slip / frames,
+        "objects": {k: kinds.count(k) for k in OBJECT_KINDS if k in kinds},
+        "mode": cfg.mode,
+        "resolution": cfg.resolution,
+    }
+    store.set_attrs(summary={k: v for k, v in summary.items() if k != "path"})
+    return summary

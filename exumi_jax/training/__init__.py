@@ -1,0 +1,1 @@
+"""Train state, step functions, sharding, checkpoints and logging."""
