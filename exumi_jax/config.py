@@ -37,7 +37,9 @@ def to_dataclass(cfg: DictConfig | dict[str, Any], cls: type[T]) -> T:
         obj = OmegaConf.to_object(merged)
     except OmegaConfBaseException as err:
         msg = str(err).split("\n")[0]
-        raise ConfigError(f"invalid {cls.__name__}: {msg}") from err
+        key = getattr(err, "full_key", None)
+        where = f" at key '{key}'" if key else ""
+        raise ConfigError(f"invalid {cls.__name__}{where}: {msg}") from err
     except ValueError as err:  # raised by __post_init__ validation
         raise ConfigError(str(err)) from err
     if not isinstance(obj, cls):  # pragma: no cover - OmegaConf contract

@@ -71,7 +71,10 @@ class DatasetStore:
       num_frames: committed frames (all episodes).
     """
 
-    def __init__(self, root: zarr.Group, path: Path, store: Any, writable: bool):
+    def __init__(
+        self, root: zarr.Group, path: Path, store: Any, writable: bool, compressor: Any = None
+    ):
+        self._compressor = compressor or default_compressor()
         self._root = root
         self.path = path
         self._store = store
@@ -253,7 +256,7 @@ class DatasetStore:
             shape=(0,) + frame_shape,
             chunks=chunks,
             dtype=value.dtype,
-            compressor=default_compressor(),
+            compressor=self._compressor,
         )
 
     def close(self) -> None:
@@ -296,9 +299,16 @@ def open_dataset(path: str | os.PathLike, mode: str = "r") -> DatasetStore:
 
 
 def create_dataset(
-    path: str | os.PathLike, attrs: dict[str, Any] | None = None, overwrite: bool = False
+    path: str | os.PathLike,
+    attrs: dict[str, Any] | None = None,
+    overwrite: bool = False,
+    compressor: numcodecs.abc.Codec | None = None,
 ) -> DatasetStore:
-    """Create an empty dataset directory store at ``path`` and open it for appending."""
+    """Create an empty dataset directory store at ``path`` and open it for appending.
+
+    ``compressor`` (a numcodecs codec) applies to every data array; the default, Blosc-LZ4,
+    decodes faster than the loader can use frames (``benchmarks/store_read.py``).
+    """
     path = Path(path)
     if path.exists() and not overwrite:
         raise FileExistsError(f"{path} exists; pass overwrite=True to replace it")
@@ -310,4 +320,4 @@ def create_dataset(
         "episode_ends", shape=(0,), chunks=(LOWDIM_CHUNK,), dtype=np.int64, compressor=None
     )
     root.attrs.update(_jsonable({"exumi_format_version": FORMAT_VERSION, **(attrs or {})}))
-    return DatasetStore(root, path, store, writable=True)
+    return DatasetStore(root, path, store, writable=True, compressor=compressor)
