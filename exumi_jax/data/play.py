@@ -187,7 +187,7 @@ class PlaySimulator:
 
     def squeeze(self) -> Iterator[FrameState]:
         yield from self._go(
-            self._dur(0.3, 0.6), "squeeze", width=self._squeeze_width(self.rng.uniform(0.3, 1.5))
+            self._dur(0.3, 0.6), "squeeze", width=self._squeeze_width(self.rng.uniform(0.5, 1.5))
         )
         yield from self._hold(self._dur(0.1, 0.4))
 
@@ -273,15 +273,15 @@ class PlaySimulator:
         held_moves = [self.lift, self.drag, self.twist, self.squeeze]
         while self._elapsed() < self.duration:
             choice = self.rng.random()
-            if choice < 0.1:
+            if choice < 0.08:
                 yield from self.poke()
                 continue
-            if choice < 0.25:
+            if choice < 0.2:
                 yield from self.slide()
                 continue
             yield from self.approach()
             yield from self.grasp()
-            for _ in range(int(self.rng.integers(3, 7))):
+            for _ in range(int(self.rng.integers(4, 9))):
                 if self._elapsed() >= self.duration:
                     break
                 yield from held_moves[int(self.rng.integers(len(held_moves)))]()
