@@ -133,18 +133,46 @@ def test_every_object_kind_gets_touched():
         assert np.all(ep["sim_object_id"] == OBJECT_KINDS.index(kind))
 
 
-def test_lifting_loads_the_pads_with_gravity_and_twisting_with_torque():
-    """Gravity pulls along the pad (tangential force) while lifted; slip happens somewhere."""
-    cfg = SyntheticConfig(resolution=24, episode_seconds=8.0, seed=4)
+def _run_primitives(kind, seed, names):
+    """Step a simulator through named primitives, feeding the gel model's state back."""
+    cfg = SyntheticConfig(resolution=24, seed=seed)
     r = EpisodeRenderer(cfg)
-    eps = [r.episode(i) for i in range(4)]
-    ft = np.concatenate(
-        [np.linalg.norm(e["sim_tangential_force"], axis=-1).max(axis=1) for e in eps]
-    )
-    fn = np.concatenate([e["sim_normal_force"].max(axis=1) for e in eps])
-    assert np.any(ft > 0.05)
-    assert np.all(ft <= r.left.gel.friction * fn + 1e-4)  # Coulomb limit per pad
-    assert np.concatenate([e["sim_slip"] for e in eps]).any()
+    rng = np.random.default_rng(seed)
+    sim = PlaySimulator(sample_object(rng, kind), rng)
+    noise = np.random.default_rng(0)
+    rows = []
+    for name in names:
+        for fs in getattr(sim, name)():
+            states = [
+                m.render(c, noise)[1]
+                for m, c in ((r.left, fs.contacts[0]), (r.right, fs.contacts[1]))
+            ]
+            sim.feedback(*states)
+            rows.append((fs.primitive, states))
+    return rows, r.left.gel.friction
+
+
+def test_lifting_loads_the_pads_with_gravity_within_friction():
+    rows, mu = _run_primitives("cylinder", 1, ["approach", "grasp", "lift"])
+    lifted = [st for name, st in rows if name == "hold"][-5:]  # holding it up in the air
+    for left, right in lifted:
+        assert left.normal_n > 0 and right.normal_n > 0
+        # gravity pulls the object down: a tangential load on both pads, inside the friction cone
+        ft = np.hypot(*left.tangential_n)
+        assert 0.05 < ft <= mu * left.normal_n + 1e-9
+    before = [st for name, st in rows if name == "approach"]
+    assert all(s.normal_n == 0 for pair in before for s in pair)
+
+
+def test_sliding_the_pads_over_the_object_slips():
+    rows, mu = _run_primitives("cylinder", 2, ["slide"])
+    sliding = [st for name, st in rows if name == "slide" and st[0].normal_n > 0]
+    assert len(sliding) > 5
+    slips = [left.slip for left, _ in sliding]
+    assert np.mean(slips) > 0.5
+    for left, _ in sliding:
+        if left.slip:  # kinetic friction: the tangential force sits on the Coulomb limit
+            assert np.hypot(*left.tangential_n) == pytest.approx(mu * left.normal_n, rel=1e-6)
 
 
 def test_reference_frames_of_both_pads_are_inactive(tiny_cfg):
