@@ -259,6 +259,29 @@ class DatasetStore:
             compressor=self._compressor,
         )
 
+    # ------------------------------------------------------------------ derived metadata
+    def read_meta(self, name: str) -> tuple[np.ndarray, dict[str, Any]] | None:
+        """A cached per-frame array under ``meta/<name>`` and its attrs, or None if absent."""
+        meta = self._root["meta"]
+        if name not in meta:
+            return None
+        arr = meta[name]
+        return np.asarray(arr[:]), dict(arr.attrs.asdict())
+
+    def write_meta(self, name: str, value: np.ndarray, attrs: dict[str, Any] | None = None) -> None:
+        """Cache a derived per-frame array (e.g. tactile activity) under ``meta/<name>``.
+
+        Derived data only: the episode arrays under ``data/`` are never touched.
+        """
+        self._require_writable()
+        if name == "episode_ends":
+            raise ValueError("meta/episode_ends is the commit record and cannot be overwritten")
+        meta = self._root["meta"]
+        arr = meta.create_dataset(
+            name, data=np.asarray(value), overwrite=True, compressor=default_compressor()
+        )
+        arr.attrs.update(_jsonable(attrs or {}))
+
     def close(self) -> None:
         if hasattr(self._store, "close"):
             self._store.close()

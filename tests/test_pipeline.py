@@ -1,0 +1,273 @@
+"""grain pipeline: chunk geometry, rejection sampling, determinism, resume, sharding."""
+
+import numpy as np
+import pytest
+
+from exumi_jax.data.activity import CACHE_NAME, frame_activity
+from exumi_jax.data.chunks import ChunkConfig, ChunkIndex, NoActiveChunksError, split_episodes
+from exumi_jax.data.pipeline import chunk_dataset, make_loader, pipeline_info
+from exumi_jax.data.store import create_dataset, open_dataset
+from exumi_jax.data.synthetic import SyntheticConfig, generate_dataset
+
+STRIDE = 3
+
+
+@pytest.fixture(scope="module")
+def play(tmp_path_factory):
+    out = tmp_path_factory.mktemp("pipe") / "play.zarr"
+    generate_dataset(
+        out, SyntheticConfig(episodes=5, seed=2, resolution=20, episode_seconds=2.5), progress=False
+    )
+    return out
+
+
+@pytest.fixture(scope="module")
+def sparse(tmp_path_factory):
+    out = tmp_path_factory.mktemp("pipe") / "task.zarr"
+    generate_dataset(
+        out,
+        SyntheticConfig(episodes=4, seed=1, mode="task", resolution=16, episode_seconds=4.0),
+        progress=False,
+    )
+    return out
+
+
+def _active_frames(path, **kw):
+    ds = open_dataset(path)
+    shares = frame_activity(ds, kw.get("pixel_threshold", 10.0))
+    return ds, (shares > kw.get("share_threshold", 0.01)).any(axis=1)
+
+
+def _batches(loader, n):
+    it = iter(loader)
+    out = [next(it) for _ in range(n)]
+    if hasattr(it, "close"):
+        it.close()
+    return out
+
+
+def _same(a, b):
+    return all(np.array_equal(a[k], b[k]) for k in a)
+
+
+def test_sample_shapes_ranges_and_chunk_geometry(play):
+    ds = open_dataset(play)
+    samples = list(
+        chunk_dataset(play, split="train", seed=0, tactile_stride=STRIDE, samples_per_epoch=25)
+    )
+    assert len(samples) == 25
+    span = 7 * STRIDE + 1
+    for s in samples:
+        assert s["tactile_history"].shape == (4, 20, 20, 3) and s["tactile_future"].shape == (
+            4,
+            20,
+            20,
+            3,
+        )
+        assert s["tactile_history"].dtype == np.float32
+        assert 0.0 <= s["tactile_history"].min() and s["tactile_history"].max() <= 1.0
+        assert s["actions"].shape == (span, 10) and s["rgb"].shape == (20, 20, 3)
+        f, start, ep = s["frame_indices"], int(s["start"]), int(s["episode"])
+        # inside one episode, never across its end
+        assert 0 <= start and start + span <= ds.episode_length(ep)
+        # history: sorted, in the first half, ending at the current frame
+        hist, fut = f[:4], f[4:]
+        assert np.all(np.diff(hist) > 0)
+        assert start <= hist[0] and hist[-1] == start + 3 * STRIDE < start + 4 * STRIDE
+        np.testing.assert_array_equal(fut, start + STRIDE * np.arange(4, 8))
+        # tactile frames are the stored frames, unaugmented
+        stored = ds.take(ep, f, keys=["tactile_combined"])["tactile_combined"]
+        np.testing.assert_allclose(s["tactile_history"], stored[:4] / 255.0, atol=1e-6)
+        np.testing.assert_allclose(s["tactile_future"], stored[4:] / 255.0, atol=1e-6)
+    sym = chunk_dataset(play, seed=0, value_range="symmetric", samples_per_epoch=3)[1]
+    assert sym["tactile_history"].min() >= -1.0 and sym["tactile_history"].min() < 0.0
+
+
+def test_resize_to_model_resolution(play):
+    s = chunk_dataset(play, seed=0, resolution=13, rgb_resolution=11, samples_per_epoch=2)[0]
+    assert s["tactile_history"].shape == (4, 13, 13, 3) and s["rgb"].shape == (11, 11, 3)
+
+
+def test_actions_are_relative_to_the_current_frame(play):
+    s = chunk_dataset(play, seed=0, normalize_actions=False, samples_per_epoch=4)[2]
+    cur = int(s["frame_indices"][3] - s["start"])
+    np.testing.assert_allclose(s["actions"][cur, :9], [0, 0, 0, 1, 0, 0, 0, 1, 0], atol=1e-6)
+    ds = open_dataset(play)
+    e0 = ds.episode_bounds(int(s["episode"]))[0]
+    width = ds.array("robot0_gripper_width")[
+        e0 + int(s["start"]) : e0 + int(s["start"]) + len(s["actions"])
+    ]
+    np.testing.assert_allclose(s["actions"][:, 9], width[:, 0])  # absolute width
+
+
+def test_action_stats_saved_and_applied(play):
+    info = pipeline_info(play, seed=0)
+    assert any(k.startswith("seed0_") for k in open_dataset(play).attrs["action_stats"])
+    raw = np.stack(
+        [
+            s["actions"]
+            for s in chunk_dataset(play, seed=0, normalize_actions=False, samples_per_epoch=40)
+        ]
+    )
+    norm = np.stack([s["actions"] for s in chunk_dataset(play, seed=0, samples_per_epoch=40)])
+    mean, std = np.asarray(info["action_stats"]["mean"]), np.asarray(info["action_stats"]["std"])
+    np.testing.assert_allclose(norm, (raw - mean) / std, rtol=1e-5, atol=1e-5)
+    assert np.all(mean[3:9] == 0) and np.all(std[3:9] == 1)
+
+
+def test_rejection_returns_only_active_chunks_on_sparse_data(sparse):
+    _, active = _active_frames(sparse)
+    ds = open_dataset(sparse)
+    info = pipeline_info(sparse, seed=0)
+    assert info["acceptance_rate"] < 0.6  # most task-mode chunks have no contact
+    samples = list(chunk_dataset(sparse, seed=0, samples_per_epoch=40))
+    assert any(int(s["draws"]) > 1 for s in samples)
+    for s in samples:
+        e0 = ds.episode_bounds(int(s["episode"]))[0]
+        steps = e0 + int(s["start"]) + STRIDE * np.arange(8)
+        assert active[steps].any()
+    # without rejection, inactive chunks do come back
+    plain = list(chunk_dataset(sparse, seed=0, reject_inactive=False, samples_per_epoch=40))
+    assert all(int(s["draws"]) == 1 for s in plain)
+    inactive = 0
+    for s in plain:
+        e0 = ds.episode_bounds(int(s["episode"]))[0]
+        inactive += not active[e0 + int(s["start"]) + STRIDE * np.arange(8)].any()
+    assert inactive > 0
+
+
+def test_a_retry_draws_a_different_chunk():
+    cfg = ChunkConfig(tactile_stride=1)
+    active = np.zeros(40, bool)
+    active[[30]] = True  # one active frame: only chunks covering frame 30 are active
+    index = ChunkIndex(np.array([40]), np.array([0]), active, np.array([40]), cfg)
+    for seed in range(20):
+        first = int(np.random.default_rng(seed).integers(len(index)))
+        ep, start, draws = index.draw(np.random.default_rng(seed))
+        assert index.active[np.nonzero(index.start == start)[0][0]]
+        if not index.active[first]:
+            assert draws > 1 and start != int(index.start[first])
+
+
+def test_no_active_frame_fails_fast(tmp_path):
+    store = create_dataset(tmp_path / "blank.zarr")
+    n = 40
+    for e in range(2):
+        store.append_episode(
+            {
+                "camera0_rgb": np.zeros((n, 8, 8, 3), np.uint8),
+                "tactile_combined": np.full((n, 8, 8, 3), [120, 0, 0], np.uint8),
+                "robot0_eef_pos": np.zeros((n, 3), np.float32),
+                "robot0_eef_rot_axis_angle": np.zeros((n, 3), np.float32),
+                "robot0_gripper_width": np.full((n, 1), 0.05, np.float32),
+                "timestamp": 10.0 * e + np.arange(n) / 30.0,
+            }
+        )
+    with pytest.raises(
+        NoActiveChunksError, match="none of .* candidate chunks has an active tactile frame"
+    ):
+        chunk_dataset(tmp_path / "blank.zarr")
+    index = ChunkIndex(
+        np.array([40]),
+        np.array([0]),
+        np.zeros(40, bool),
+        np.array([40]),
+        ChunkConfig(tactile_stride=1, max_draws=7),
+    )
+    with pytest.raises(NoActiveChunksError, match="in 7 draws"):
+        index.draw(np.random.default_rng(0))
+
+
+def test_short_episodes_skipped_and_counted(play, caplog):
+    ds = open_dataset(play)
+    # a stride so long that only episodes with enough frames remain
+    stride = (min(ds.episode_lengths) - 1) // 7 + 1
+    with caplog.at_level("WARNING"):
+        info = pipeline_info(play, seed=0, tactile_stride=stride, reject_inactive=False)
+    assert info["skipped_episodes"], "the shortest episode should not fit"
+    assert "shorter than one chunk" in caplog.text
+
+
+def test_split_by_episode_is_deterministic_and_disjoint(play):
+    a, b = split_episodes(32, seed=3), split_episodes(32, seed=3)
+    assert np.array_equal(a["val"], b["val"]) and len(a["val"]) == 2 and len(a["train"]) == 30
+    assert not set(a["val"]) & set(a["train"])
+    assert not np.array_equal(split_episodes(32, seed=4)["val"], a["val"])
+    val = list(chunk_dataset(play, split="val", seed=0))
+    train_eps = set(split_episodes(5, 0)["train"].tolist())
+    assert val and all(int(s["episode"]) not in train_eps for s in val)
+    again = list(chunk_dataset(play, split="val", seed=0))
+    assert all(_same(x, y) for x, y in zip(val, again, strict=True))
+
+
+def test_same_seed_same_batches_other_seed_differs(play):
+    a = _batches(make_loader(play, 3, seed=5, shard_index=0, shard_count=1), 4)
+    b = _batches(make_loader(play, 3, seed=5, shard_index=0, shard_count=1), 4)
+    c = _batches(make_loader(play, 3, seed=6, shard_index=0, shard_count=1), 4)
+    assert all(_same(x, y) for x, y in zip(a, b, strict=True))
+    assert not all(_same(x, y) for x, y in zip(a, c, strict=True))
+
+
+def test_iterator_state_restores_exactly_mid_epoch(play):
+    loader = make_loader(play, 2, seed=1, shard_index=0, shard_count=1, samples_per_epoch=7)
+    it = iter(loader)
+    for _ in range(5):  # past an epoch boundary (7 samples / 2 per batch)
+        next(it)
+    state = it.get_state()
+    expected = [next(it) for _ in range(4)]
+    fresh = iter(make_loader(play, 2, seed=1, shard_index=0, shard_count=1, samples_per_epoch=7))
+    fresh.set_state(state)
+    assert all(_same(x, next(fresh)) for x in expected)
+
+
+def test_iterator_state_in_an_orbax_checkpoint(play, tmp_path):
+    import grain
+    import orbax.checkpoint as ocp
+
+    def loader():
+        return make_loader(play, 2, seed=2, shard_index=0, shard_count=1)
+
+    it = iter(loader())
+    for _ in range(3):
+        next(it)
+    with ocp.CheckpointManager(tmp_path / "ckpt") as mngr:
+        mngr.save(3, args=ocp.args.Composite(data=grain.checkpoint.CheckpointSave(it)))
+        mngr.wait_until_finished()
+    expected = [next(it) for _ in range(3)]
+    restored = iter(loader())
+    with ocp.CheckpointManager(tmp_path / "ckpt") as mngr:
+        mngr.restore(3, args=ocp.args.Composite(data=grain.checkpoint.CheckpointRestore(restored)))
+    assert all(_same(x, next(restored)) for x in expected)
+
+
+def test_worker_count_does_not_change_batches(play):
+    ref = _batches(make_loader(play, 2, seed=3, num_workers=0, shard_index=0, shard_count=1), 3)
+    for workers in (1, 2):
+        got = _batches(
+            make_loader(play, 2, seed=3, num_workers=workers, shard_index=0, shard_count=1), 3
+        )
+        assert all(_same(x, y) for x, y in zip(ref, got, strict=True)), workers
+
+
+def test_two_processes_read_disjoint_shards(play):
+    full = _batches(make_loader(play, 1, seed=4, shard_index=0, shard_count=1), 8)
+    s0 = _batches(make_loader(play, 1, seed=4, shard_index=0, shard_count=2), 4)
+    s1 = _batches(make_loader(play, 1, seed=4, shard_index=1, shard_count=2), 4)
+    # process k gets global samples k, k + 2, k + 4, ...: disjoint, and together the whole stream
+    for j in range(4):
+        assert _same(s0[j], full[2 * j]) and _same(s1[j], full[2 * j + 1])
+    keys0 = {(int(b["episode"][0]), tuple(b["frame_indices"][0])) for b in s0}
+    keys1 = {(int(b["episode"][0]), tuple(b["frame_indices"][0])) for b in s1}
+    assert not keys0 & keys1
+
+
+def test_activity_cached_in_store_and_invalidated(play):
+    ds = open_dataset(play)
+    frame_activity(ds, 10.0)
+    arr, attrs = open_dataset(play).read_meta(CACHE_NAME)
+    assert arr.shape == (ds.num_frames, 2) and attrs["pixel_threshold"] == 10.0
+    other = frame_activity(open_dataset(play), 4.0)
+    assert open_dataset(play).read_meta(CACHE_NAME)[1]["pixel_threshold"] == 4.0
+    assert other.sum() >= arr.sum()  # a lower threshold marks at least as many pixels
+    # the episode data itself is untouched
+    assert "tactile_active_share" not in open_dataset(play).keys
