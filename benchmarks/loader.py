@@ -39,12 +39,21 @@ def main() -> None:
     try:
         for mode in ("play", "task"):
             path = tmp / f"{mode}.zarr"
-            generate_dataset(path, SyntheticConfig(episodes=args.episodes, mode=mode, resolution=224,
-                                                   episode_seconds=8.0), progress=False)
+            generate_dataset(
+                path,
+                SyntheticConfig(
+                    episodes=args.episodes, mode=mode, resolution=224, episode_seconds=8.0
+                ),
+                progress=False,
+            )
             info = pipeline_info(path)
-            print(f"\n{mode}: {info['candidates']} candidate chunks, acceptance rate {info['acceptance_rate']:.1%}"
-                  f" (expected draws per sample {1 / max(info['acceptance_rate'], 1e-9):.1f})")
-            print(f"{'workers':>8s} {'batches/s':>10s} {'samples/s':>10s}   batch {args.batch}, 224x224")
+            print(
+                f"\n{mode}: {info['candidates']} candidate chunks, acceptance rate {info['acceptance_rate']:.1%}"
+                f" (expected draws per sample {1 / max(info['acceptance_rate'], 1e-9):.1f})"
+            )
+            print(
+                f"{'workers':>8s} {'batches/s':>10s} {'samples/s':>10s}   batch {args.batch}, 224x224"
+            )
             for workers in (0, 1, 2):
                 bps, sps = measure(path, args.batch, workers, args.seconds)
                 print(f"{workers:8d} {bps:10.2f} {sps:10.1f}")

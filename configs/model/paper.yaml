@@ -1,8 +1,9 @@
-# The paper's shapes: 224 x 224 tactile, KL-F16 VAE (14 x 14 x 16 latents, 128 base
-# channels), 12 + 12 transformer layers of width 768, per-token MLP head 6 x 1024.
+# The paper's shapes: 224 x 224 tactile, KL-F16 VAE (14 x 14 x 16 latents, 128 base channels),
+# 12 + 12 transformer layers of width 768, per-token MLP head 6 x 1024.
 name: paper
 resolution: 224
-vae: {downsample: 16, latent_channels: 16, base_channels: 128}
-fusion: {width: 768, depth: 12, decoder_depth: 12, heads: 12, patch_size: 1}
+rgb_resolution: 224
+vae: {base_channels: 128, channel_mult: [1, 1, 2, 2, 4], latent_channels: 16, blocks: 1}
+fusion: {width: 768, depth: 12, decoder_depth: 12, heads: 12, patch_size: 1, max_mask_ratio: 0.5, max_offset: 64}
 diffusion: {width: 1024, depth: 6, train_steps: 1000, sample_steps: 100}
-rgb_encoder: {width: 64}
+rgb_width: 64

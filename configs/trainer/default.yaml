@@ -1,11 +1,17 @@
-# Bound to the trainer schema by the pretraining issue.
+# Schema: exumi_jax/training/config.py::TrainerConfig
 seed: 0
-max_steps: 2000
-batch_size: 16
-eval_every: 500
-checkpoint_every: 500
+max_steps: 300
+batch_size: 8
+eval_every: 100
+checkpoint_every: 100
+log_every: 10
 lr: 3.0e-4
-warmup_steps: 100
+warmup_steps: 50
 weight_decay: 0.05
 grad_clip: 1.0
-ema_decay: 0.999
+ema_decay: 0.995
+train_vae: true
+compute_dtype: float32
+num_workers: 0
+eval_batches: 4
+eval_sample_steps: 10

@@ -1,0 +1,44 @@
+"""TPP pretraining.
+
+    python -m experiments.pretrain                                   # synthetic default, model=small
+    python -m experiments.pretrain model=tiny trainer.max_steps=3 +ablation=no_action run_dir=D
+
+Re-running the same command resumes from ``run_dir``.
+"""
+
+from __future__ import annotations
+
+import logging
+import sys
+
+import hydra
+from omegaconf import DictConfig
+
+from exumi_jax.config import ConfigError, register_schema, to_dataclass
+from exumi_jax.training.config import PretrainConfig
+from exumi_jax.training.pretrain import run
+
+register_schema("pretrain_schema", PretrainConfig)
+
+
+@hydra.main(config_path="../configs", config_name="pretrain", version_base="1.3")
+def main(cfg: DictConfig) -> None:
+    for name in ("absl", "orbax", "jax", "grain"):  # keep the console to progress and results
+        logging.getLogger(name).setLevel(logging.WARNING)
+    try:
+        result = run(to_dataclass(cfg, PretrainConfig))
+    except (ConfigError, FileNotFoundError, FileExistsError, KeyError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        sys.exit(2)
+    train, ev = result["train"], result["eval"]
+    print(f"step {result['step']}: train loss {train.get('train/loss', float('nan')):.4f}", end="")
+    if ev:
+        print(
+            f", val pixel MSE {ev['val/mse']:.5f} (shuffled actions {ev['val/mse_shuffled_actions']:.5f})",
+            end="",
+        )
+    print(f"\ncheckpoints: {result['checkpoints']}")
+
+
+if __name__ == "__main__":
+    main()

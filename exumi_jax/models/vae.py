@@ -1,0 +1,145 @@
+"""KL-regularised convolutional autoencoder for 3-channel tactile images (LDM's KL-F style).
+
+``encode``: ``(B, H, W, 3)`` in [0, 1] -> ``(mean, logvar)`` each ``(B, H/f, W/f, C)`` with
+``f = 2 ** (len(channel_mult) - 1)`` (KL-F16: 224 -> 14 x 14, C = 16). ``decode`` inverts it.
+Unlike UVA's frozen VAE, this one is trained inside TPP; weights can also be loaded from a
+local file (``load_vae_params``) and frozen by the optimizer.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import jax
+import jax.numpy as jnp
+from flax import nnx
+
+__all__ = ["VAEConfig", "VAE", "kl_divergence"]
+
+
+@dataclass
+class VAEConfig:
+    """Attributes: base_channels; channel_mult per level (levels - 1 downsamplings);
+    latent_channels; blocks per level."""
+
+    base_channels: int = 32
+    channel_mult: list[int] = field(default_factory=lambda: [1, 2, 2])
+    latent_channels: int = 4
+    blocks: int = 1
+
+    @property
+    def downsample(self) -> int:
+        return 2 ** (len(self.channel_mult) - 1)
+
+
+def _groups(c: int) -> int:
+    for g in (32, 16, 8, 4, 2, 1):
+        if c % g == 0 and c >= g:
+            return g
+    return 1
+
+
+class ResBlock(nnx.Module):
+    def __init__(self, c_in: int, c_out: int, *, rngs: nnx.Rngs, dtype=None):
+        self.n1 = nnx.GroupNorm(c_in, num_groups=_groups(c_in), rngs=rngs)
+        self.c1 = nnx.Conv(c_in, c_out, (3, 3), rngs=rngs, dtype=dtype)
+        self.n2 = nnx.GroupNorm(c_out, num_groups=_groups(c_out), rngs=rngs)
+        self.c2 = nnx.Conv(c_out, c_out, (3, 3), rngs=rngs, dtype=dtype)
+        self.skip = nnx.Conv(c_in, c_out, (1, 1), rngs=rngs, dtype=dtype) if c_in != c_out else None
+
+    def __call__(self, x):
+        h = self.c1(jax.nn.silu(self.n1(x)))
+        h = self.c2(jax.nn.silu(self.n2(h)))
+        return h + (self.skip(x) if self.skip is not None else x)
+
+
+class Encoder(nnx.Module):
+    def __init__(self, cfg: VAEConfig, *, rngs: nnx.Rngs, dtype=None):
+        chans = [cfg.base_channels * m for m in cfg.channel_mult]
+        self.stem = nnx.Conv(3, chans[0], (3, 3), rngs=rngs, dtype=dtype)
+        blocks, downs = [], []
+        c = chans[0]
+        for i, co in enumerate(chans):
+            level = []
+            for _ in range(cfg.blocks):
+                level.append(ResBlock(c, co, rngs=rngs, dtype=dtype))
+                c = co
+            blocks.append(nnx.List(level))
+            last = i == len(chans) - 1
+            downs.append(
+                None if last else nnx.Conv(c, c, (3, 3), strides=(2, 2), rngs=rngs, dtype=dtype)
+            )
+        self.blocks = nnx.List(blocks)
+        self.downs = nnx.List(downs)
+        self.mid = ResBlock(c, c, rngs=rngs, dtype=dtype)
+        self.norm = nnx.GroupNorm(c, num_groups=_groups(c), rngs=rngs)
+        self.out = nnx.Conv(c, 2 * cfg.latent_channels, (3, 3), rngs=rngs, dtype=dtype)
+
+    def __call__(self, x):
+        h = self.stem(x)
+        for level, down in zip(self.blocks, self.downs, strict=True):
+            for blk in level:
+                h = blk(h)
+            if down is not None:
+                h = down(h)
+        h = self.mid(h)
+        return self.out(jax.nn.silu(self.norm(h)))
+
+
+class Decoder(nnx.Module):
+    def __init__(self, cfg: VAEConfig, *, rngs: nnx.Rngs, dtype=None):
+        chans = [cfg.base_channels * m for m in cfg.channel_mult][::-1]
+        c = chans[0]
+        self.stem = nnx.Conv(cfg.latent_channels, c, (3, 3), rngs=rngs, dtype=dtype)
+        self.mid = ResBlock(c, c, rngs=rngs, dtype=dtype)
+        blocks, ups = [], []
+        for i, co in enumerate(chans):
+            level = []
+            for _ in range(cfg.blocks):
+                level.append(ResBlock(c, co, rngs=rngs, dtype=dtype))
+                c = co
+            blocks.append(nnx.List(level))
+            last = i == len(chans) - 1
+            ups.append(None if last else nnx.Conv(c, c, (3, 3), rngs=rngs, dtype=dtype))
+        self.blocks = nnx.List(blocks)
+        self.ups = nnx.List(ups)
+        self.norm = nnx.GroupNorm(c, num_groups=_groups(c), rngs=rngs)
+        self.out = nnx.Conv(c, 3, (3, 3), rngs=rngs, dtype=dtype)
+
+    def __call__(self, z):
+        h = self.mid(self.stem(z))
+        for level, up in zip(self.blocks, self.ups, strict=True):
+            for blk in level:
+                h = blk(h)
+            if up is not None:
+                b, hh, ww, cc = h.shape
+                h = up(jax.image.resize(h, (b, 2 * hh, 2 * ww, cc), "nearest"))
+        return self.out(jax.nn.silu(self.norm(h)))
+
+
+def kl_divergence(mean: jax.Array, logvar: jax.Array) -> jax.Array:
+    """KL(q || N(0, I)) per sample, summed over latent dims, averaged over the batch."""
+    kl = 0.5 * (jnp.square(mean) + jnp.exp(logvar) - 1.0 - logvar)
+    return jnp.mean(jnp.sum(kl.reshape(kl.shape[0], -1), axis=-1))
+
+
+class VAE(nnx.Module):
+    """Images in [0, 1] are mapped to [-1, 1] inside; ``decode`` returns [0, 1]-scaled output
+    (unclipped, so the reconstruction loss keeps gradients at the range ends)."""
+
+    def __init__(self, cfg: VAEConfig, *, rngs: nnx.Rngs, dtype=None):
+        self.cfg = cfg
+        self.encoder = Encoder(cfg, rngs=rngs, dtype=dtype)
+        self.decoder = Decoder(cfg, rngs=rngs, dtype=dtype)
+
+    def encode(self, x: jax.Array) -> tuple[jax.Array, jax.Array]:
+        moments = self.encoder(x * 2.0 - 1.0)
+        mean, logvar = jnp.split(moments, 2, axis=-1)
+        return mean, jnp.clip(logvar, -30.0, 20.0)
+
+    def decode(self, z: jax.Array) -> jax.Array:
+        return (self.decoder(z) + 1.0) * 0.5
+
+    @staticmethod
+    def sample(mean: jax.Array, logvar: jax.Array, key: jax.Array) -> jax.Array:
+        return mean + jnp.exp(0.5 * logvar) * jax.random.normal(key, mean.shape, mean.dtype)

@@ -1,0 +1,232 @@
+"""The TPP pretraining loop, in labelled sections (big_vision style).
+
+``run(cfg)`` trains from scratch or resumes from ``cfg.run_dir`` (model, optimizer, EMA, step,
+RNG and the data iterator are all restored, so a resumed run continues exactly). It writes
+``metrics.jsonl`` (train rows: ``train/*``, ``lr``, ``grad_norm``, ``samples_per_s``,
+``data_wait_s``; eval rows: ``val/mse``, ``val/mse_shuffled_actions``), eval panels under
+``panels/`` and checkpoints under ``checkpoints/``.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import nnx
+from tqdm import tqdm
+
+from exumi_jax.data.default_dataset import resolve_dataset
+from exumi_jax.data.pipeline import make_loader, pipeline_info
+from exumi_jax.models.tpp import TPP
+from exumi_jax.training.checkpoint import Checkpointer
+from exumi_jax.training.config import PretrainConfig, tpp_config
+from exumi_jax.training.logger import MetricsLogger, save_panel
+from exumi_jax.training.state import OptimConfig, init_state, lr_schedule, make_optimizer
+from exumi_jax.training.step import (
+    ModelBinder,
+    make_mesh,
+    make_predict,
+    make_train_step,
+    replicate,
+    shard_batch,
+)
+
+__all__ = ["run", "build_model", "evaluate", "load_vae_params"]
+
+log = logging.getLogger(__name__)
+
+
+def build_model(cfg: PretrainConfig) -> TPP:
+    dtype = jnp.bfloat16 if cfg.trainer.compute_dtype == "bfloat16" else None
+    model = TPP(tpp_config(cfg), rngs=nnx.Rngs(cfg.trainer.seed), dtype=dtype)
+    if cfg.model.vae_weights:
+        load_vae_params(model, cfg.model.vae_weights)
+    return model
+
+
+def load_vae_params(model: TPP, path: str) -> None:
+    """Load VAE weights from a local ``.npz`` of flattened ``a/b/c`` parameter paths."""
+    p = Path(path)
+    if not p.exists():
+        raise FileNotFoundError(f"VAE weights {p} not found (weights are never downloaded)")
+    flat = dict(np.load(p))
+    state = nnx.state(model.vae, nnx.Param)
+    pure = nnx.to_pure_dict(state)
+    leaves = jax.tree_util.tree_flatten_with_path(pure)[0]
+    missing = []
+    for path_keys, _ in leaves:
+        name = "/".join(str(getattr(k, "key", k)) for k in path_keys)
+        if name not in flat:
+            missing.append(name)
+    if missing:
+        raise KeyError(
+            f"{p}: missing VAE parameters {missing[:5]} (+{max(len(missing) - 5, 0)} more)"
+        )
+    new = jax.tree_util.tree_map_with_path(
+        lambda kp, x: jnp.asarray(flat["/".join(str(getattr(k, "key", k)) for k in kp)], x.dtype),
+        pure,
+    )
+    nnx.replace_by_pure_dict(state, new)
+    nnx.update(model.vae, state)
+
+
+def evaluate(
+    predict, params, loader, mesh, key, max_batches: int
+) -> tuple[dict[str, float], tuple | None]:
+    """Val pixel MSE of DDIM predictions, and the same with actions shuffled within the batch."""
+    se, se_shuf, n = 0.0, 0.0, 0
+    panel = None
+    it = iter(loader)
+    for b, host in enumerate(it):
+        if b >= max_batches:
+            break
+        batch = shard_batch(host, mesh)
+        k = jax.random.fold_in(key, b)
+        pred = np.asarray(predict(params, batch, k))
+        shuffled = dict(batch, actions=jnp.roll(batch["actions"], 1, axis=0))
+        pred_s = np.asarray(predict(params, shuffled, k))
+        true = np.asarray(host["tactile_future"])
+        se += float(np.mean((pred - true) ** 2)) * len(true)
+        se_shuf += float(np.mean((pred_s - true) ** 2)) * len(true)
+        n += len(true)
+        if panel is None:
+            panel = (pred, true, np.asarray(host["tactile_history"]))
+    if hasattr(it, "close"):
+        it.close()
+    if n == 0:
+        return {}, None
+    return {"val/mse": se / n, "val/mse_shuffled_actions": se_shuf / n}, panel
+
+
+def run(cfg: PretrainConfig, progress: bool = True, stop_at: int | None = None) -> dict[str, Any]:
+    """Train (or resume) TPP; returns the last train and eval metrics and the checkpoint dir.
+
+    ``stop_at`` ends this invocation early at that step (with a checkpoint), as a preemption
+    would; the schedule still targets ``trainer.max_steps``.
+    """
+    tr = cfg.trainer
+    run_dir = Path(cfg.run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    if cfg.distributed:
+        jax.distributed.initialize()
+
+    # ---------------------------------------------------------------- data
+    data_path = resolve_dataset(cfg.data, progress=progress)
+    popts = {
+        **asdict(cfg.pipeline),
+        "resolution": cfg.model.resolution,
+        "rgb_resolution": cfg.model.rgb_resolution,
+    }
+    info = pipeline_info(data_path, "train", tr.seed, **popts)
+    mesh = make_mesh(tr.num_devices or None)
+    n_dev = mesh.devices.size
+    if tr.batch_size % n_dev:
+        raise ValueError(f"trainer.batch_size {tr.batch_size} must be divisible by {n_dev} devices")
+    loader = make_loader(data_path, tr.batch_size, "train", tr.seed, tr.num_workers, **popts)
+    val_info = pipeline_info(data_path, "val", tr.seed, **popts)
+    val_bs = (min(tr.batch_size, val_info["samples_per_epoch"]) // n_dev) * n_dev
+    val_loader = make_loader(data_path, val_bs, "val", tr.seed, 0, **popts) if val_bs else None
+
+    # ---------------------------------------------------------------- model, optimizer, state
+    model = build_model(cfg)
+    _, template, _ = nnx.split(model, nnx.Param, ...)
+    optim = OptimConfig(
+        lr=tr.lr,
+        warmup_steps=tr.warmup_steps,
+        max_steps=tr.max_steps,
+        weight_decay=tr.weight_decay,
+        grad_clip=tr.grad_clip,
+        train_vae=tr.train_vae,
+    )
+    graphdef, rest, state = init_state(
+        model, make_optimizer(optim, nnx.to_pure_dict(template)), tr.seed
+    )
+    tx = make_optimizer(optim, state["params"])
+    bind = ModelBinder(graphdef, template, rest)
+    dtype = jnp.bfloat16 if tr.compute_dtype == "bfloat16" else jnp.float32
+    train_step = make_train_step(bind, tx, tr.ema_decay, dtype)
+    predict = make_predict(bind, tr.eval_sample_steps)
+
+    # ---------------------------------------------------------------- resume
+    ckpt = Checkpointer(run_dir, tr.keep_checkpoints)
+    data_it = iter(loader)
+    meta = {
+        "config": _jsonable(asdict(cfg)),
+        "data_path": str(data_path),
+        "action_stats": info["action_stats"],
+        "pipeline": {k: v for k, v in info.items() if k != "action_stats"},
+    }
+    restored = ckpt.restore(state, data_it)
+    if restored is not None:
+        step0, state, _ = restored
+        print(f"resumed from {ckpt.dir}/{step0}")
+    state = replicate(state, mesh)
+    (run_dir / "config.json").write_text(json.dumps(meta["config"], indent=2))
+
+    # ---------------------------------------------------------------- train loop
+    logger = MetricsLogger(run_dir, cfg.wandb, config=meta["config"])
+    eval_key = jax.random.fold_in(jax.random.wrap_key_data(jnp.asarray(state["rng"])), 0x5EED)
+    last_train, last_eval = {}, {}
+    step = int(state["step"])
+    bar = tqdm(total=tr.max_steps, initial=step, desc="pretrain", unit="step", disable=not progress)
+    wait, t_log, n_log = 0.0, time.perf_counter(), 0
+    try:
+        end = tr.max_steps if stop_at is None else min(stop_at, tr.max_steps)
+        while step < end:
+            t0 = time.perf_counter()
+            host = next(data_it)
+            wait += time.perf_counter() - t0
+            state, metrics = train_step(state, shard_batch(host, mesh))
+            step += 1
+            n_log += 1
+            bar.update(1)
+            if step % tr.log_every == 0 or step == tr.max_steps:
+                metrics = jax.device_get(metrics)
+                dt = time.perf_counter() - t_log
+                last_train = {
+                    f"train/{k}": float(v) for k, v in metrics.items() if k != "grad_norm"
+                }
+                last_train.update(
+                    grad_norm=float(metrics["grad_norm"]),
+                    lr=float(lr_schedule(optim)(step)),
+                    samples_per_s=n_log * tr.batch_size / dt,
+                    data_wait_s=wait / n_log,
+                )
+                logger.log(step, last_train)
+                bar.set_postfix(loss=f"{last_train['train/loss']:.4f}")
+                wait, t_log, n_log = 0.0, time.perf_counter(), 0
+            if val_loader is not None and (step % tr.eval_every == 0 or step == tr.max_steps):
+                last_eval, panel = evaluate(
+                    predict, state["ema"], val_loader, mesh, eval_key, tr.eval_batches
+                )
+                if last_eval:
+                    logger.log(step, last_eval)
+                    png = save_panel(run_dir / "panels" / f"step_{step:07d}.png", *panel)
+                    logger.image(step, "val/panel", png)
+            if step % tr.checkpoint_every == 0 or step in (tr.max_steps, end):
+                ckpt.save(step, state, data_it, meta)
+    finally:
+        bar.close()
+        ckpt.close()
+        logger.close()
+        if hasattr(data_it, "close"):
+            data_it.close()
+    return {
+        "step": step,
+        "train": last_train,
+        "eval": last_eval,
+        "checkpoints": str(ckpt.dir),
+        "data_path": str(data_path),
+        "acceptance_rate": info["acceptance_rate"],
+    }
+
+
+def _jsonable(x: Any) -> Any:
+    return json.loads(json.dumps(x, default=lambda o: list(o) if isinstance(o, tuple) else str(o)))

@@ -1,0 +1,97 @@
+"""Train state as a plain pytree, the optimizer, and EMA.
+
+The state is ``{"step", "params", "opt_state", "ema", "rng"}``: params and EMA are pure dicts
+of the nnx parameter state (what orbax saves), ``rng`` the raw key data of the run's base key.
+Per-step randomness is ``fold_in(base_key, step)``, so a resumed run draws exactly the keys the
+uninterrupted run would.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import optax
+from flax import nnx
+
+__all__ = [
+    "OptimConfig",
+    "lr_schedule",
+    "make_optimizer",
+    "init_state",
+    "param_labels",
+    "ema_update",
+    "step_key",
+]
+
+
+@dataclass
+class OptimConfig:
+    """AdamW with linear warmup + cosine decay and global-norm clipping."""
+
+    lr: float = 3e-4
+    warmup_steps: int = 100
+    max_steps: int = 2000
+    weight_decay: float = 0.05
+    grad_clip: float = 1.0
+    train_vae: bool = True
+
+
+def param_labels(params: Any) -> Any:
+    """``"vae"`` for VAE parameters, ``"rest"`` for everything else (same tree as params)."""
+
+    def label(path, _):
+        first = path[0]
+        name = getattr(first, "key", getattr(first, "name", str(first)))
+        return "vae" if name == "vae" else "rest"
+
+    return jax.tree_util.tree_map_with_path(label, params)
+
+
+def lr_schedule(cfg: OptimConfig) -> optax.Schedule:
+    """Linear warmup to ``lr`` then cosine decay to 5 % of it at ``max_steps``."""
+    return optax.warmup_cosine_decay_schedule(
+        0.0,
+        cfg.lr,
+        max(cfg.warmup_steps, 1),
+        max(cfg.max_steps, cfg.warmup_steps + 1),
+        end_value=cfg.lr * 0.05,
+    )
+
+
+def make_optimizer(cfg: OptimConfig, params: Any) -> optax.GradientTransformation:
+    schedule = lr_schedule(cfg)
+    adamw = optax.chain(
+        optax.clip_by_global_norm(cfg.grad_clip),
+        optax.adamw(schedule, weight_decay=cfg.weight_decay),
+    )
+    if cfg.train_vae:
+        return adamw
+    # a frozen VAE gets exactly zero updates: its weights stay bit-identical
+    return optax.multi_transform({"rest": adamw, "vae": optax.set_to_zero()}, param_labels(params))
+
+
+def init_state(
+    model: nnx.Module, tx: optax.GradientTransformation, seed: int
+) -> tuple[nnx.GraphDef, Any, dict]:
+    """``(graphdef, non-param state, train state)`` for a freshly built model."""
+    graphdef, params, rest = nnx.split(model, nnx.Param, ...)
+    params = nnx.to_pure_dict(params)
+    state = {
+        "step": jnp.zeros((), jnp.int32),
+        "params": params,
+        "opt_state": tx.init(params),
+        "ema": jax.tree.map(jnp.copy, params),
+        "rng": jax.random.key_data(jax.random.key(seed)),
+    }
+    return graphdef, rest, state
+
+
+def ema_update(ema: Any, params: Any, decay: float) -> Any:
+    return jax.tree.map(lambda e, p: decay * e + (1.0 - decay) * p, ema, params)
+
+
+def step_key(state: dict) -> jax.Array:
+    return jax.random.fold_in(jax.random.wrap_key_data(state["rng"]), state["step"])

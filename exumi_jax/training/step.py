@@ -1,0 +1,109 @@
+"""Pure, jitted step functions: train step (donated state), eval loss and DDIM prediction.
+
+Data parallel with ``jax.sharding``: a 1-D mesh over a ``data`` axis; parameters, optimizer
+state and EMA are replicated, the batch is sharded along its leading axis. XLA inserts the
+gradient all-reduce, so one step on N devices equals one step on 1 device for the same batch.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from flax import nnx
+from jax.sharding import Mesh, NamedSharding
+from jax.sharding import PartitionSpec as P
+
+from exumi_jax.training.state import ema_update, step_key
+
+__all__ = [
+    "ModelBinder",
+    "make_mesh",
+    "shard_batch",
+    "replicate",
+    "make_train_step",
+    "make_predict",
+    "MODEL_KEYS",
+]
+
+MODEL_KEYS = ("tactile_history", "tactile_future", "actions", "rgb", "frame_indices")
+
+
+class ModelBinder:
+    """Rebuilds the nnx model from a pure parameter dict inside a traced function."""
+
+    def __init__(self, graphdef: nnx.GraphDef, template: nnx.State, rest: nnx.State):
+        self.graphdef, self.template, self.rest = graphdef, template, rest
+
+    def __call__(self, params: Any) -> nnx.Module:
+        state = jax.tree.map(lambda a: a, self.template)
+        nnx.replace_by_pure_dict(state, params)
+        return nnx.merge(self.graphdef, state, self.rest)
+
+
+def make_mesh(num_devices: int | None = None) -> Mesh:
+    devices = jax.devices()[: num_devices or len(jax.devices())]
+    return Mesh(np.asarray(devices), ("data",))
+
+
+def replicate(tree: Any, mesh: Mesh) -> Any:
+    return jax.device_put(tree, NamedSharding(mesh, P()))
+
+
+def shard_batch(batch: dict[str, np.ndarray], mesh: Mesh) -> dict[str, jax.Array]:
+    """Model inputs of a host batch, sharded over the ``data`` axis (batch % devices == 0)."""
+    n = mesh.devices.size
+    out = {}
+    for k in MODEL_KEYS:
+        v = np.asarray(batch[k])
+        if v.shape[0] % n:
+            raise ValueError(f"batch size {v.shape[0]} is not divisible by {n} devices")
+        out[k] = jax.device_put(v, NamedSharding(mesh, P("data")))
+    return out
+
+
+def _cast(batch: dict[str, jax.Array], dtype) -> dict[str, jax.Array]:
+    return {
+        k: (v.astype(dtype) if jnp.issubdtype(v.dtype, jnp.floating) else v)
+        for k, v in batch.items()
+    }
+
+
+def make_train_step(
+    bind: ModelBinder, tx: optax.GradientTransformation, ema_decay: float, compute_dtype=jnp.float32
+) -> Callable[[dict, dict], tuple[dict, dict]]:
+    """``(state, batch) -> (state, metrics)`` under ``jax.jit`` with the state donated."""
+
+    def loss_fn(params, batch, key):
+        model = bind(params)
+        return model.loss(_cast(batch, compute_dtype), key)
+
+    def train_step(state, batch):
+        key = step_key(state)
+        (_, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(state["params"], batch, key)
+        updates, opt_state = tx.update(grads, state["opt_state"], state["params"])
+        params = optax.apply_updates(state["params"], updates)
+        metrics = dict(metrics, grad_norm=optax.global_norm(grads))
+        new = {
+            "step": state["step"] + 1,
+            "params": params,
+            "opt_state": opt_state,
+            "ema": ema_update(state["ema"], params, ema_decay),
+            "rng": state["rng"],
+        }
+        return new, metrics
+
+    return jax.jit(train_step, donate_argnums=(0,))
+
+
+def make_predict(bind: ModelBinder, steps: int) -> Callable[[Any, dict, jax.Array], jax.Array]:
+    """``(params, batch, key) -> future frames (B, 4, H, W, 3)`` with DDIM in ``steps`` steps."""
+
+    def predict(params, batch, key):
+        return bind(params).predict(batch, key, steps)
+
+    return jax.jit(predict)
