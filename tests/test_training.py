@@ -1,0 +1,215 @@
+"""Pretraining: loss falls, resume equality, multi-device equality, CLI, checkpoints."""
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import jax
+import numpy as np
+import orbax.checkpoint as ocp
+import pytest
+from flax import nnx
+
+from exumi_jax.config import to_dataclass
+from exumi_jax.data.synthetic import SyntheticConfig, generate_dataset
+from exumi_jax.training.config import PretrainConfig
+from exumi_jax.training.logger import MetricsLogger
+from exumi_jax.training.pretrain import build_model, run
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY_MODEL = {
+    "name": "tiny",
+    "resolution": 16,
+    "rgb_resolution": 16,
+    "vae": {"base_channels": 4, "channel_mult": [1, 2, 2], "latent_channels": 3},
+    "fusion": {"width": 24, "depth": 1, "decoder_depth": 1, "heads": 2},
+    "diffusion": {"width": 32, "depth": 2, "sample_steps": 2},
+    "rgb_width": 4,
+}
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    out = tmp_path_factory.mktemp("train") / "tiny.zarr"
+    generate_dataset(
+        out, SyntheticConfig(episodes=5, seed=1, resolution=16, episode_seconds=3.0), progress=False
+    )
+    return out
+
+
+def make_cfg(data, run_dir, **trainer):
+    t = {
+        "max_steps": 6,
+        "batch_size": 4,
+        "eval_every": 1000,
+        "checkpoint_every": 1000,
+        "log_every": 1,
+        "lr": 2e-3,
+        "warmup_steps": 2,
+        "ema_decay": 0.9,
+        "eval_batches": 1,
+        "eval_sample_steps": 2,
+        **trainer,
+    }
+    return to_dataclass(
+        {
+            "data": {"path": str(data)},
+            "model": TINY_MODEL,
+            "trainer": t,
+            "run_dir": str(run_dir),
+            "wandb": "disabled",
+        },
+        PretrainConfig,
+    )
+
+
+def rows(run_dir):
+    return [json.loads(line) for line in (Path(run_dir) / "metrics.jsonl").read_text().splitlines()]
+
+
+def final_params(run_dir):
+    with ocp.CheckpointManager(Path(run_dir).resolve() / "checkpoints") as mngr:
+        step = mngr.latest_step()
+        state = mngr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore()))[
+            "state"
+        ]
+    return step, state["params"]
+
+
+def test_loss_falls_on_tiny_synthetic_data(data, tmp_path):
+    result = run(
+        make_cfg(data, tmp_path / "fall", max_steps=150, log_every=10, warmup_steps=10),
+        progress=False,
+    )
+    losses = [r["train/loss"] for r in rows(tmp_path / "fall") if "train/loss" in r]
+    assert len(losses) == 15
+    assert np.mean(losses[-3:]) < 0.7 * np.mean(losses[:2])
+    ev = result["eval"]
+    assert 0 < ev["val/mse"] < 1 and 0 < ev["val/mse_shuffled_actions"] < 1
+    assert list((tmp_path / "fall" / "panels").glob("*.png"))
+
+
+def test_resume_continues_exactly(data, tmp_path):
+    """6 steps in one go == 3 steps, stop, resume, 3 steps (losses and final parameters)."""
+    run(make_cfg(data, tmp_path / "a"), progress=False)
+    run(make_cfg(data, tmp_path / "b"), progress=False, stop_at=3)
+    assert final_params(tmp_path / "b")[0] == 3
+    run(make_cfg(data, tmp_path / "b"), progress=False)
+    la = [(r["step"], r["train/loss"]) for r in rows(tmp_path / "a") if "train/loss" in r]
+    lb = [(r["step"], r["train/loss"]) for r in rows(tmp_path / "b") if "train/loss" in r]
+    assert [s for s, _ in la] == [1, 2, 3, 4, 5, 6] == [s for s, _ in lb]
+    np.testing.assert_allclose([v for _, v in la], [v for _, v in lb], rtol=1e-6)
+    sa, pa = final_params(tmp_path / "a")
+    sb, pb = final_params(tmp_path / "b")
+    assert sa == sb == 6
+    for x, y in zip(jax.tree.leaves(pa), jax.tree.leaves(pb), strict=True):
+        np.testing.assert_allclose(x, y, rtol=1e-6, atol=1e-7)
+
+
+def test_one_step_on_four_devices_equals_one_device(data, tmp_path):
+    script = textwrap.dedent(f"""
+        import numpy as np, jax
+        from flax import nnx
+        from exumi_jax.config import to_dataclass
+        from exumi_jax.data.pipeline import chunk_dataset
+        from exumi_jax.training.config import PretrainConfig
+        from exumi_jax.training.pretrain import build_model
+        from exumi_jax.training.state import OptimConfig, init_state, make_optimizer
+        from exumi_jax.training.step import ModelBinder, make_mesh, make_train_step, replicate, shard_batch
+        assert len(jax.devices()) == 4
+        cfg = to_dataclass({{"data": {{"path": {str(data)!r}}}, "model": {TINY_MODEL!r}}}, PretrainConfig)
+        ds = chunk_dataset({str(data)!r}, seed=0, resolution=16, rgb_resolution=16, samples_per_epoch=4)
+        batch = {{k: np.stack([ds[i][k] for i in range(4)]) for k in ds[0]}}
+        out = []
+        for n in (1, 4):
+            model = build_model(cfg)
+            _, template, _ = nnx.split(model, nnx.Param, ...)
+            tx = make_optimizer(OptimConfig(lr=1e-2, warmup_steps=1), nnx.to_pure_dict(template))
+            graphdef, rest, state = init_state(model, tx, 0)
+            step = make_train_step(ModelBinder(graphdef, template, rest), tx, 0.9)
+            mesh = make_mesh(n)
+            state = replicate(state, mesh)
+            for _ in range(2):  # the first step has lr 0 (warmup); the second moves the weights
+                state, m = step(state, shard_batch(batch, mesh))
+            out.append((float(m["loss"]), jax.device_get(state["params"])))
+        (l1, p1), (l4, p4) = out
+        assert abs(l1 - l4) < 1e-5 * max(1, abs(l1)), (l1, l4)
+        # Adam divides by sqrt(v): near-zero gradients amplify the different summation order of
+        # the all-reduce, so parameters agree to 2 % of one step's learning rate (1e-2)
+        for a, b in zip(jax.tree.leaves(p1), jax.tree.leaves(p4)):
+            np.testing.assert_allclose(a, b, rtol=1e-4, atol=2e-4)
+        print("EQUAL", l1, l4)
+    """)
+    env = dict(
+        os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", PYTHONPATH=str(ROOT)
+    )
+    res = subprocess.run(
+        [sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=600
+    )
+    assert res.returncode == 0, res.stderr[-3000:]
+    assert "EQUAL" in res.stdout
+
+
+def test_cli_end_to_end_and_rerun_resumes(data, tmp_path):
+    run_dir = tmp_path / "cli"
+    args = [
+        sys.executable,
+        "-m",
+        "experiments.pretrain",
+        "model=tiny",
+        f"data.path={data}",
+        "trainer=tiny",
+        "trainer.max_steps=3",
+        "trainer.eval_every=3",
+        "trainer.batch_size=2",
+        "+ablation=no_action",
+        f"run_dir={run_dir}",
+        "wandb=disabled",
+        "model.resolution=16",
+        "model.rgb_resolution=16",
+    ]
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    res = subprocess.run(args, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stderr[-3000:]
+    assert "val pixel MSE" in res.stdout and "checkpoints:" in res.stdout
+    r = rows(run_dir)
+    assert any("train/loss" in x for x in r)
+    assert any("val/mse" in x and "val/mse_shuffled_actions" in x for x in r)
+    cfg = json.loads((run_dir / "config.json").read_text())
+    assert cfg["ablation"]["name"] == "no_action" and cfg["ablation"]["use_action"] is False
+    again = subprocess.run(args, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=600)
+    assert again.returncode == 0 and "resumed from" in again.stdout
+    bad = subprocess.run(
+        args + ["trainer.max_stepz=3"], cwd=tmp_path, env=env, capture_output=True, text=True
+    )
+    assert bad.returncode != 0 and "max_stepz" in bad.stderr
+
+
+def test_nan_fails_loudly(tmp_path):
+    logger = MetricsLogger(tmp_path, "disabled")
+    logger.log(1, {"train/loss": 1.0})
+    with pytest.raises(FloatingPointError, match="step 2: train/loss = nan"):
+        logger.log(2, {"train/loss": float("nan")})
+
+
+def test_vae_weights_load_from_a_local_file(data, tmp_path):
+    cfg = make_cfg(data, tmp_path / "x")
+    src = build_model(cfg)
+    flat = {}
+    for path, leaf in jax.tree_util.tree_flatten_with_path(
+        nnx.to_pure_dict(nnx.state(src.vae, nnx.Param))
+    )[0]:
+        flat["/".join(str(getattr(k, "key", k)) for k in path)] = np.asarray(leaf) + 0.5
+    np.savez(tmp_path / "vae.npz", **flat)
+    cfg.model.vae_weights = str(tmp_path / "vae.npz")
+    dst = build_model(cfg)
+    got = nnx.to_pure_dict(nnx.state(dst.vae, nnx.Param))
+    want = nnx.to_pure_dict(nnx.state(src.vae, nnx.Param))
+    for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want), strict=True):
+        np.testing.assert_allclose(a, np.asarray(b) + 0.5)
+    cfg.model.vae_weights = str(tmp_path / "missing.npz")
+    with pytest.raises(FileNotFoundError, match="never downloaded"):
+        build_model(cfg)
