@@ -175,3 +175,15 @@ def test_vae_learns_only_when_trainable(train_vae):
     assert _unchanged(before["vae"], after["vae"]) != train_vae
     assert not _unchanged(before["head"], after["head"])
     assert not _unchanged(before["fusion"], after["fusion"])
+
+
+def test_bfloat16_compute_option_runs():
+    model = TPP(tiny_cfg(), rngs=nnx.Rngs(0), dtype=jnp.bfloat16)
+    batch = {
+        k: (v.astype(jnp.bfloat16) if v.dtype == jnp.float32 else v)
+        for k, v in make_batch().items()
+    }
+    loss, _ = nnx.jit(lambda m, b, k: m.loss(b, k))(model, batch, jax.random.key(0))
+    assert np.isfinite(float(loss))
+    # parameters stay float32 (mixed precision): only the compute is bfloat16
+    assert model.head.inp.kernel[...].dtype == jnp.float32

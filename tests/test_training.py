@@ -111,13 +111,13 @@ def test_resume_continues_exactly(data, tmp_path):
 
 def test_one_step_on_four_devices_equals_one_device(data, tmp_path):
     script = textwrap.dedent(f"""
-        import numpy as np, jax
+        import numpy as np, jax, optax
         from flax import nnx
         from exumi_jax.config import to_dataclass
         from exumi_jax.data.pipeline import chunk_dataset
         from exumi_jax.training.config import PretrainConfig
         from exumi_jax.training.pretrain import build_model
-        from exumi_jax.training.state import OptimConfig, init_state, make_optimizer
+        from exumi_jax.training.state import init_state
         from exumi_jax.training.step import ModelBinder, make_mesh, make_train_step, replicate, shard_batch
         assert len(jax.devices()) == 4
         cfg = to_dataclass({{"data": {{"path": {str(data)!r}}}, "model": {TINY_MODEL!r}}}, PretrainConfig)
@@ -127,20 +127,22 @@ def test_one_step_on_four_devices_equals_one_device(data, tmp_path):
         for n in (1, 4):
             model = build_model(cfg)
             _, template, _ = nnx.split(model, nnx.Param, ...)
-            tx = make_optimizer(OptimConfig(lr=1e-2, warmup_steps=1), nnx.to_pure_dict(template))
+            # plain SGD: updates are linear in the gradients, so parameter equality is well posed
+            # (Adam's g / sqrt(v) turns a 1e-12 difference in a near-zero gradient into +-lr)
+            tx = optax.sgd(1e-2)
             graphdef, rest, state = init_state(model, tx, 0)
             step = make_train_step(ModelBinder(graphdef, template, rest), tx, 0.9)
             mesh = make_mesh(n)
             state = replicate(state, mesh)
-            for _ in range(2):  # the first step has lr 0 (warmup); the second moves the weights
-                state, m = step(state, shard_batch(batch, mesh))
+            before = jax.device_get(state["params"])
+            state, m = step(state, shard_batch(batch, mesh))
+            moved = [not np.array_equal(a, b) for a, b in zip(jax.tree.leaves(before), jax.tree.leaves(jax.device_get(state["params"])))]
+            assert sum(moved) > len(moved) // 2, "the step must actually update the parameters"
             out.append((float(m["loss"]), jax.device_get(state["params"])))
         (l1, p1), (l4, p4) = out
         assert abs(l1 - l4) < 1e-5 * max(1, abs(l1)), (l1, l4)
-        # Adam divides by sqrt(v): near-zero gradients amplify the different summation order of
-        # the all-reduce, so parameters agree to 2 % of one step's learning rate (1e-2)
         for a, b in zip(jax.tree.leaves(p1), jax.tree.leaves(p4)):
-            np.testing.assert_allclose(a, b, rtol=1e-4, atol=2e-4)
+            np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-7)
         print("EQUAL", l1, l4)
     """)
     env = dict(

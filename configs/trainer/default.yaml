@@ -1,9 +1,9 @@
 # Schema: exumi_jax/training/config.py::TrainerConfig
 seed: 0
-max_steps: 300
+max_steps: 100
 batch_size: 8
-eval_every: 100
-checkpoint_every: 100
+eval_every: 50
+checkpoint_every: 50
 log_every: 10
 lr: 3.0e-4
 warmup_steps: 50
@@ -13,5 +13,5 @@ ema_decay: 0.995
 train_vae: true
 compute_dtype: float32
 num_workers: 0
-eval_batches: 4
+eval_batches: 2
 eval_sample_steps: 10

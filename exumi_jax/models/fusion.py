@@ -24,7 +24,7 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
-from exumi_jax.models.layers import Mlp, TransformerBlock
+from exumi_jax.models.layers import Mlp, TransformerBlock, apply_block
 
 __all__ = ["FusionConfig", "FusionTransformer"]
 
@@ -42,6 +42,7 @@ class FusionConfig:
     patch_size: int = 1
     max_mask_ratio: float = 0.5
     max_offset: int = 64
+    remat: bool = False
 
 
 def _init(shape, rngs: nnx.Rngs) -> nnx.Param:
@@ -135,7 +136,7 @@ class FusionTransformer(nnx.Module):
         r = (rgb + self.type_emb[...][0])[:, None, :]
         x = jnp.concatenate([r, h, a], axis=1)
         for blk in self.encoder:
-            x = blk(x)
+            x = apply_block(blk, x, remat=self.cfg.remat)
         return self.enc_norm(x)
 
     def decode(self, enc: jax.Array, future_offsets: jax.Array) -> jax.Array:
@@ -145,7 +146,7 @@ class FusionTransformer(nnx.Module):
         q = q.reshape(b, tf * self.n, -1) + self.type_emb[...][3]
         x = jnp.concatenate([enc, q], axis=1)
         for blk in self.decoder:
-            x = blk(x)
+            x = apply_block(blk, x, remat=self.cfg.remat)
         return self.out_norm(x[:, enc.shape[1] :])
 
     def pooled(self, enc: jax.Array, history_tokens: int) -> jax.Array:

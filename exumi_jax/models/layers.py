@@ -8,7 +8,15 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
-__all__ = ["Mlp", "TransformerBlock", "AdaLNBlock", "timestep_embedding", "modulate"]
+__all__ = ["apply_block", "Mlp", "TransformerBlock", "AdaLNBlock", "timestep_embedding", "modulate"]
+
+
+def apply_block(block: nnx.Module, *args, remat: bool = False):
+    """``block(*args)``, optionally rematerialised (activations recomputed in the backward pass
+    instead of stored: the paper-size VAE at 224 x 224 otherwise keeps tens of GB alive)."""
+    if remat:
+        return nnx.remat(lambda b, *a: b(*a))(block, *args)
+    return block(*args)
 
 
 def timestep_embedding(t: jax.Array, dim: int, max_period: float = 10_000.0) -> jax.Array:

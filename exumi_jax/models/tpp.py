@@ -14,7 +14,11 @@ Losses (weights in :class:`TPPConfig`):
     sampled noise level (clipped), weighted per sample by ``ab`` so that hopeless high-noise
     estimates do not dominate; it back-propagates into the head, the transformer, and the VAE
     decoder, and costs one decoder pass instead of a full sampler run;
-  - ``vae_recon`` + ``kl``: the VAE's own reconstruction of all 8 frames and its KL term.
+    (``recon_frames`` random future frames per step, 0 = all 4: at 224 x 224 the decoder
+    dominates the step);
+  - ``vae_recon`` + ``kl``: the VAE's own reconstruction (of ``vae_recon_frames`` random history
+    frames per step) and its KL term over the 4 history frames. The future frames are encoded
+    without gradient: they are only diffusion targets.
 """
 
 from __future__ import annotations
@@ -53,6 +57,8 @@ class TPPConfig:
     vae_recon_weight: float = 1.0
     kl_weight: float = 1e-4
     x0_clip: float = 6.0
+    vae_recon_frames: int = 2  # history frames per sample the VAE reconstructs per step; 0 = all 4
+    recon_frames: int = 0  # future frames per sample in the pixel loss per step; 0 = all 4
 
     def __post_init__(self) -> None:
         f = self.vae.downsample * self.fusion.patch_size
@@ -161,20 +167,25 @@ class TPP(nnx.Module):
     ) -> tuple[jax.Array, dict[str, jax.Array]]:
         """Total loss and its parts (see the module docstring)."""
         cfg = self.cfg
-        k_mask, k_t, k_noise, k_z = jax.random.split(key, 4)
+        k_mask, k_t, k_noise, k_z, k_pick, k_rec = jax.random.split(key, 6)
         hist, fut = batch["tactile_history"], batch["tactile_future"]
-        both = jnp.concatenate([hist, fut], axis=1)
-        mean, logvar = self._encode_frames(both)
-        z = VAE.sample(mean, logvar, k_z)
-        vae_recon = jnp.mean(jnp.square(self._decode_frames(z) - both))
+        # history latents carry gradients (conditioning + the VAE's own losses); the future
+        # latents are diffusion targets only, so they are encoded without a backward pass
+        mean_h, logvar_h = self._encode_frames(hist)
+        mean_f, logvar_f = jax.lax.stop_gradient(self._encode_frames(fut))
+        z_f = VAE.sample(mean_f, logvar_f, k_z)
+        # the VAE's own reconstruction on a random subset of the history frames: the decoder at
+        # full resolution is the most expensive part of the step; over steps every frame is seen
+        nv = cfg.vae_recon_frames if 0 < cfg.vae_recon_frames < 4 else 4
+        pick = jax.random.permutation(k_pick, 4)[:nv]
+        z_h = VAE.sample(mean_h[:, pick], logvar_h[:, pick], jax.random.fold_in(k_z, 1))
+        vae_recon = jnp.mean(jnp.square(self._decode_frames(z_h) - hist[:, pick]))
         kl = kl_divergence(
-            rearrange(mean, "b t h w c -> (b t) h w c"),
-            rearrange(logvar, "b t h w c -> (b t) h w c"),
+            rearrange(mean_h, "b t h w c -> (b t) h w c"),
+            rearrange(logvar_h, "b t h w c -> (b t) h w c"),
         )
-        hist_tokens = self.to_tokens(mean[:, :4])
-        # the diffusion target is the (sampled) future latent; no gradient through the target
-        x0 = jax.lax.stop_gradient(self.to_tokens(z[:, 4:]))
-        cond = self._condition(hist_tokens, batch, k_mask)
+        x0 = self.to_tokens(z_f)
+        cond = self._condition(self.to_tokens(mean_h), batch, k_mask)
         b = x0.shape[0]
         t = jax.random.randint(k_t, (b,), 0, cfg.diffusion.train_steps)
         noise = jax.random.normal(k_noise, x0.shape)
@@ -182,8 +193,10 @@ class TPP(nnx.Module):
         eps = self.head(x_t, t, cond)
         diffusion = jnp.mean(jnp.square(eps - noise))
         x0_hat = jnp.clip(self.schedule.predict_x0(x_t, t, eps), -cfg.x0_clip, cfg.x0_clip)
-        pred = self._decode_frames(self.from_tokens(x0_hat, 4))
-        per_sample = jnp.mean(jnp.square(pred - fut), axis=(1, 2, 3, 4))
+        nr = cfg.recon_frames if 0 < cfg.recon_frames < 4 else 4
+        fr = jax.random.permutation(k_rec, 4)[:nr]
+        pred = self._decode_frames(self.from_tokens(x0_hat, 4)[:, fr])
+        per_sample = jnp.mean(jnp.square(pred - fut[:, fr]), axis=(1, 2, 3, 4))
         w = self.schedule.ab(t)
         recon = jnp.sum(w * per_sample) / jnp.maximum(jnp.sum(w), 1e-6)
         total = (

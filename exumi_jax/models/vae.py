@@ -14,6 +14,8 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
+from exumi_jax.models.layers import apply_block
+
 __all__ = ["VAEConfig", "VAE", "kl_divergence"]
 
 
@@ -26,6 +28,7 @@ class VAEConfig:
     channel_mult: list[int] = field(default_factory=lambda: [1, 2, 2])
     latent_channels: int = 4
     blocks: int = 1
+    remat: bool = False
 
     @property
     def downsample(self) -> int:
@@ -74,12 +77,13 @@ class Encoder(nnx.Module):
         self.mid = ResBlock(c, c, rngs=rngs, dtype=dtype)
         self.norm = nnx.GroupNorm(c, num_groups=_groups(c), rngs=rngs)
         self.out = nnx.Conv(c, 2 * cfg.latent_channels, (3, 3), rngs=rngs, dtype=dtype)
+        self.remat = cfg.remat
 
     def __call__(self, x):
         h = self.stem(x)
         for level, down in zip(self.blocks, self.downs, strict=True):
             for blk in level:
-                h = blk(h)
+                h = apply_block(blk, h, remat=self.remat)
             if down is not None:
                 h = down(h)
         h = self.mid(h)
@@ -105,12 +109,13 @@ class Decoder(nnx.Module):
         self.ups = nnx.List(ups)
         self.norm = nnx.GroupNorm(c, num_groups=_groups(c), rngs=rngs)
         self.out = nnx.Conv(c, 3, (3, 3), rngs=rngs, dtype=dtype)
+        self.remat = cfg.remat
 
     def __call__(self, z):
         h = self.mid(self.stem(z))
         for level, up in zip(self.blocks, self.ups, strict=True):
             for blk in level:
-                h = blk(h)
+                h = apply_block(blk, h, remat=self.remat)
             if up is not None:
                 b, hh, ww, cc = h.shape
                 h = up(jax.image.resize(h, (b, 2 * hh, 2 * ww, cc), "nearest"))

@@ -28,6 +28,8 @@ class ModelConfig:
     vae_recon_weight: float = 1.0
     kl_weight: float = 1e-4
     x0_clip: float = 6.0
+    vae_recon_frames: int = 2
+    recon_frames: int = 0
     vae_weights: str = ""  # a local .npz of VAE parameters to start from (nothing is downloaded)
 
 
@@ -42,10 +44,10 @@ class AblationConfig:
 @dataclass
 class TrainerConfig:
     seed: int = 0
-    max_steps: int = 300
+    max_steps: int = 100
     batch_size: int = 8
-    eval_every: int = 100
-    checkpoint_every: int = 100
+    eval_every: int = 50
+    checkpoint_every: int = 50
     log_every: int = 10
     lr: float = 3e-4
     warmup_steps: int = 50
@@ -56,7 +58,7 @@ class TrainerConfig:
     compute_dtype: str = "float32"
     num_workers: int = 0
     num_devices: int = 0  # 0 = all local devices
-    eval_batches: int = 4
+    eval_batches: int = 2
     eval_sample_steps: int = 10
     keep_checkpoints: int = 3
 
@@ -102,4 +104,6 @@ def tpp_config(cfg: PretrainConfig) -> TPPConfig:
         vae_recon_weight=m.vae_recon_weight,
         kl_weight=m.kl_weight,
         x0_clip=m.x0_clip,
+        vae_recon_frames=m.vae_recon_frames,
+        recon_frames=m.recon_frames,
     )

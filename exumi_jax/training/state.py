@@ -89,7 +89,11 @@ def init_state(
     return graphdef, rest, state
 
 
-def ema_update(ema: Any, params: Any, decay: float) -> Any:
+def ema_update(ema: Any, params: Any, decay: float, step: jax.Array | int | None = None) -> Any:
+    """EMA of the weights. With ``step``, the decay warms up as ``min(decay, (1 + s) / (10 + s))``
+    so that a short run's EMA is not dominated by the initial weights."""
+    if step is not None:
+        decay = jnp.minimum(decay, (1.0 + step) / (10.0 + step))
     return jax.tree.map(lambda e, p: decay * e + (1.0 - decay) * p, ema, params)
 
 

@@ -92,7 +92,7 @@ def make_train_step(
             "step": state["step"] + 1,
             "params": params,
             "opt_state": opt_state,
-            "ema": ema_update(state["ema"], params, ema_decay),
+            "ema": ema_update(state["ema"], params, ema_decay, state["step"]),
             "rng": state["rng"],
         }
         return new, metrics

@@ -1,0 +1,186 @@
+"""TPP train-step cost: median step time, samples/s, peak RSS, achieved FLOP/s vs a matmul ceiling.
+
+    python benchmarks/train_step.py --model paper --batch 1 8
+    python benchmarks/train_step.py --model tiny --batch 8 --loader
+
+Each (model, batch) runs in a fresh subprocess so peak RSS is that configuration's own. FLOPs
+come from XLA's cost analysis of the compiled step; the ceiling is a large jitted f32 matmul
+timed in the same process. ``--loader`` also times the data loader at the model's resolution.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def child(model_name: str, batch: int, steps: int, dtype: str) -> dict:
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+    import yaml
+    from flax import nnx
+
+    from exumi_jax.config import to_dataclass
+    from exumi_jax.training.config import PretrainConfig
+    from exumi_jax.training.pretrain import build_model
+    from exumi_jax.training.state import OptimConfig, init_state, make_optimizer
+    from exumi_jax.training.step import ModelBinder, make_train_step
+
+    model_cfg = yaml.safe_load((ROOT / "configs" / "model" / f"{model_name}.yaml").read_text())
+    cfg = to_dataclass({"model": model_cfg, "trainer": {"compute_dtype": dtype}}, PretrainConfig)
+    r, rr, a = cfg.model.resolution, cfg.model.rgb_resolution, cfg.pipeline.num_actions
+    rng = np.random.default_rng(0)
+    batch_np = {
+        "tactile_history": rng.random((batch, 4, r, r, 3), dtype=np.float32),
+        "tactile_future": rng.random((batch, 4, r, r, 3), dtype=np.float32),
+        "actions": rng.normal(size=(batch, a, 10)).astype(np.float32),
+        "rgb": rng.random((batch, rr, rr, 3), dtype=np.float32),
+        "frame_indices": np.tile(np.array([0, 3, 6, 9, 12, 15, 18, 21], np.int32), (batch, 1)),
+    }
+    model = build_model(cfg)
+    _, template, _ = nnx.split(model, nnx.Param, ...)
+    n_params = sum(x.size for x in jax.tree.leaves(nnx.to_pure_dict(template)))
+    tx = make_optimizer(OptimConfig(), nnx.to_pure_dict(template))
+    graphdef, rest, state = init_state(model, tx, 0)
+    del model
+    step = make_train_step(
+        ModelBinder(graphdef, template, rest),
+        tx,
+        0.999,
+        jnp.bfloat16 if dtype == "bfloat16" else jnp.float32,
+    )
+    b = {k: jnp.asarray(v) for k, v in batch_np.items()}
+    t0 = time.perf_counter()
+    compiled = step.lower(state, b).compile()
+    compile_s = time.perf_counter() - t0
+    cost = compiled.cost_analysis()
+    cost = cost[0] if isinstance(cost, list) else cost
+    flops = float(cost.get("flops", float("nan"))) if cost else float("nan")
+    times = []
+    for _ in range(steps):
+        t0 = time.perf_counter()
+        state, metrics = step(state, b)
+        jax.block_until_ready(metrics["loss"])
+        times.append(time.perf_counter() - t0)
+    # matmul ceiling of this machine in the same process
+    n = 2048
+    x = jnp.ones((n, n), jnp.float32)
+    mm = jax.jit(lambda x: x @ x)
+    mm(x).block_until_ready()
+    t0 = time.perf_counter()
+    for _ in range(5):
+        mm(x).block_until_ready()
+    ceiling = 5 * 2 * n**3 / (time.perf_counter() - t0)
+    med = statistics.median(times[1:] if len(times) > 1 else times)
+    return {
+        "model": model_name,
+        "batch": batch,
+        "dtype": dtype,
+        "params_M": n_params / 1e6,
+        "compile_s": compile_s,
+        "median_step_s": med,
+        "samples_per_s": batch / med,
+        "peak_rss_gb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6,
+        "step_gflop": flops / 1e9,
+        "achieved_gflops": flops / med / 1e9,
+        "matmul_ceiling_gflops": ceiling / 1e9,
+        "device": str(jax.devices()[0].platform),
+    }
+
+
+def loader_rate(model_name: str, batch: int) -> float:
+    import tempfile
+
+    import yaml
+
+    from exumi_jax.data.pipeline import make_loader
+    from exumi_jax.data.synthetic import SyntheticConfig, generate_dataset
+
+    res = yaml.safe_load((ROOT / "configs" / "model" / f"{model_name}.yaml").read_text())[
+        "resolution"
+    ]
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "d.zarr"
+        generate_dataset(
+            path, SyntheticConfig(episodes=3, resolution=res, episode_seconds=6.0), progress=False
+        )
+        it = iter(make_loader(path, batch, seed=0, shard_index=0, shard_count=1))
+        next(it)
+        t0, n = time.perf_counter(), 0
+        while time.perf_counter() - t0 < 5.0:
+            next(it)
+            n += 1
+        return n * batch / (time.perf_counter() - t0)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--model", default="paper")
+    ap.add_argument("--batch", type=int, nargs="+", default=[1, 8])
+    ap.add_argument("--steps", type=int, default=3)
+    ap.add_argument("--dtype", default="float32", choices=["float32", "bfloat16"])
+    ap.add_argument("--loader", action="store_true")
+    ap.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.child:
+        print("RESULT " + json.dumps(child(args.model, args.batch[0], args.steps, args.dtype)))
+        return
+    results = []
+    for b in args.batch:
+        cmd = [
+            sys.executable,
+            __file__,
+            "--child",
+            "--model",
+            args.model,
+            "--batch",
+            str(b),
+            "--steps",
+            str(args.steps),
+            "--dtype",
+            args.dtype,
+        ]
+        out = subprocess.run(
+            cmd, capture_output=True, text=True, env=dict(os.environ, PYTHONPATH=str(ROOT))
+        )
+        line = [x for x in out.stdout.splitlines() if x.startswith("RESULT ")]
+        if not line:
+            print(f"batch {b} failed:\n{out.stderr[-2000:]}")
+            continue
+        r = json.loads(line[0][7:])
+        results.append(r)
+        print(
+            f"model={r['model']} batch={b} {r['dtype']} on {r['device']}: params {r['params_M']:.1f} M, "
+            f"median step {r['median_step_s']:.3f} s, {r['samples_per_s']:.2f} samples/s, "
+            f"peak RSS {r['peak_rss_gb']:.2f} GB, {r['step_gflop']:.1f} GFLOP/step, "
+            f"{r['achieved_gflops']:.1f} GFLOP/s = {r['achieved_gflops'] / r['matmul_ceiling_gflops']:.0%} "
+            f"of the {r['matmul_ceiling_gflops']:.1f} GFLOP/s matmul ceiling (compile {r['compile_s']:.0f} s)"
+        )
+    if args.model == "paper":
+        for r in results:
+            if r["batch"] == 1:
+                print(
+                    f"vs reference PyTorch (168 s, 21.4 GB per batch-1 fp32 step): "
+                    f"{168 / r['median_step_s']:.1f}x faster, {21.4 / max(r['peak_rss_gb'], 1e-9):.1f}x less memory"
+                )
+    if args.loader:
+        for r in results:
+            rate = loader_rate(args.model, r["batch"])
+            print(
+                f"loader at {args.model} resolution, batch {r['batch']}: {rate:.0f} samples/s = "
+                f"{rate / r['samples_per_s']:.1f}x the train step's consumption"
+            )
+
+
+if __name__ == "__main__":
+    main()
