@@ -8,7 +8,8 @@ Batch (from :mod:`exumi_jax.data.pipeline`; images in [0, 1]):
   ``rgb (B, H', W', 3)``, ``frame_indices (B, 8)`` (history then future frame of the episode).
 
 Losses (weights in :class:`TPPConfig`):
-  - ``diffusion``: epsilon MSE on the future latent tokens at a random noise level;
+  - ``diffusion``: epsilon MSE on the future latent tokens (posterior means) at a random noise
+    level;
   - ``recon``: pixel MSE between decoded predictions and the true future frames. The prediction
     is the *one-step clean-latent estimate* ``x0 = (x_t - sqrt(1 - ab) eps) / sqrt(ab)`` at the
     sampled noise level (clipped), weighted per sample by ``ab`` so that hopeless high-noise
@@ -172,8 +173,7 @@ class TPP(nnx.Module):
         # history latents carry gradients (conditioning + the VAE's own losses); the future
         # latents are diffusion targets only, so they are encoded without a backward pass
         mean_h, logvar_h = self._encode_frames(hist)
-        mean_f, logvar_f = jax.lax.stop_gradient(self._encode_frames(fut))
-        z_f = VAE.sample(mean_f, logvar_f, k_z)
+        mean_f, _ = jax.lax.stop_gradient(self._encode_frames(fut))
         # the VAE's own reconstruction on a random subset of the history frames: the decoder at
         # full resolution is the most expensive part of the step; over steps every frame is seen
         nv = cfg.vae_recon_frames if 0 < cfg.vae_recon_frames < 4 else 4
@@ -184,7 +184,9 @@ class TPP(nnx.Module):
             rearrange(mean_h, "b t h w c -> (b t) h w c"),
             rearrange(logvar_h, "b t h w c -> (b t) h w c"),
         )
-        x0 = self.to_tokens(z_f)
+        # the target is the posterior *mean*: the jointly trained VAE starts with a posterior std
+        # near 1, and a sampled target would be mostly the VAE's own noise
+        x0 = self.to_tokens(mean_f)
         cond = self._condition(self.to_tokens(mean_h), batch, k_mask)
         b = x0.shape[0]
         t = jax.random.randint(k_t, (b,), 0, cfg.diffusion.train_steps)
