@@ -142,7 +142,7 @@ class ChunkIndex:
         self.episode = np.concatenate(starts_ep) if starts_ep else np.zeros(0, np.int64)
         self.start = np.concatenate(starts_fr) if starts_fr else np.zeros(0, np.int64)
         offsets = np.concatenate([[0], ends[:-1]]).astype(np.int64)
-        # chunk is active when any of its 8 tactile frames is active (prefix sums over steps)
+        # a chunk is active when any of its 8 tactile frames is active
         g0 = offsets[self.episode] + self.start
         steps = g0[:, None] + cfg.tactile_stride * np.arange(WINDOW)[None, :]
         self.active = active[steps].any(axis=1) if len(g0) else np.zeros(0, bool)

@@ -147,14 +147,7 @@ class ChunkSampler:
         tac = ds.take(episode, frames, keys=["tactile_combined"])["tactile_combined"]
         rgb = ds.take(episode, [current], keys=["camera0_rgb"])["camera0_rgb"][0]
         e0, _ = ds.episode_bounds(episode)
-        steps = start + np.arange(cfg.num_actions) * cfg.action_stride
-        low = {k: v[e0 + steps] for k, v in self._lowdim.items()}
-        actions = relative_actions(
-            low["robot0_eef_pos"],
-            low["robot0_eef_rot_axis_angle"],
-            low["robot0_gripper_width"],
-            current=(current - start) // cfg.action_stride,
-        )
+        actions = chunk_actions(self._lowdim, e0, start, cfg)
         if cfg.normalize_actions:
             actions = self.normalizer.normalize(actions)
         tac_f = _to_float(tac, cfg.resolution, "unit")
@@ -173,6 +166,19 @@ class ChunkSampler:
             "start": np.int32(start),
             "draws": np.int32(draws),
         }
+
+
+def chunk_actions(
+    lowdim: dict[str, np.ndarray], e0: int, start: int, cfg: ChunkConfig
+) -> np.ndarray:
+    """Relative actions ``(A, 10)`` of the chunk starting at episode frame ``start``.
+
+    ``lowdim`` holds the whole dataset's pose and width arrays; ``e0`` is the episode's first
+    global frame. The current frame is the last history step, ``start + 3 * tactile_stride``.
+    """
+    steps = e0 + start + np.arange(cfg.num_actions) * cfg.action_stride
+    current = (HISTORY - 1) * cfg.tactile_stride // cfg.action_stride
+    return relative_actions(*(lowdim[k][steps] for k in LOWDIM), current=current)
 
 
 def _build(path: str | os.PathLike, split: str, seed: int, cfg: PipelineConfig) -> ChunkSampler:
@@ -218,14 +224,7 @@ def _action_stats(ds, path: str, seed: int, cfg: PipelineConfig) -> ActionNormal
     acts = []
     for j in picks:
         e, st = int(index.episode[j]), int(index.start[j])
-        e0 = ds.episode_bounds(e)[0]
-        steps = e0 + st + np.arange(cfg.num_actions) * cfg.action_stride
-        cur = (HISTORY - 1) * cfg.tactile_stride // cfg.action_stride
-        acts.append(
-            relative_actions(
-                low[LOWDIM[0]][steps], low[LOWDIM[1]][steps], low[LOWDIM[2]][steps], cur
-            )
-        )
+        acts.append(chunk_actions(low, ds.episode_bounds(e)[0], st, cfg))
     normalizer = ActionNormalizer.fit(np.stack(acts))
     try:
         writer = open_dataset(path, mode="a")

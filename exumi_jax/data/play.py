@@ -104,6 +104,7 @@ class PlaySimulator:
         self.rel_angle = 0.0  # object rotation on the pads from torsional slip, rad
         self.frames = 0
         self._prev_obj_in_tcp: np.ndarray | None = None
+        self._prev_obj_world = self.obj_pos.copy()
         self._prev_tilt = 0.0
         self._last_states: tuple[ContactState, ContactState] | None = None
 
@@ -366,7 +367,7 @@ class PlaySimulator:
         if self.held:
             on_table = self.obj_pos[2] <= obj.rest_height + 1e-3
             if on_table:
-                moved = self.obj_pos - getattr(self, "_prev_obj_world", self.obj_pos)
+                moved = self.obj_pos - self._prev_obj_world
                 v = moved[:2] / dt
                 if np.linalg.norm(v) > 1e-3:
                     f_world = np.zeros(3)

@@ -31,7 +31,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from exumi_jax.data.tactile import TactileCalibration, depth_to_darkening, to_gray
+from exumi_jax.data.tactile import TactileCalibration, depth_to_darkening
 
 __all__ = ["SHAPES", "Contact", "ContactState", "SensorModel", "GelParams"]
 
@@ -289,7 +289,3 @@ class SensorModel:
     def reference(self) -> np.ndarray:
         """The no-contact reference at the output resolution, ``(H, W)`` uint8."""
         return self.ref_u8
-
-    @staticmethod
-    def gray(img: np.ndarray) -> np.ndarray:
-        return to_gray(img)

@@ -124,7 +124,7 @@ class EpisodeRenderer:
         share = tactile.active_share(gray, model.reference(), self.cfg.pixel_threshold)
         return share > self.cfg.share_threshold
 
-    def episode(self, index: int, show_progress: bool = False) -> dict[str, np.ndarray]:
+    def episode(self, index: int) -> dict[str, np.ndarray]:
         """Episode ``index`` (deterministic for ``(seed, index)``), schema keys + ``sim_*``."""
         cfg = self.cfg
         rng = np.random.default_rng([cfg.seed, index])

@@ -10,6 +10,7 @@ from exumi_jax.models.diffusion import DiffusionConfig
 from exumi_jax.models.fusion import FusionConfig
 from exumi_jax.models.tpp import TPPConfig
 from exumi_jax.models.vae import VAEConfig
+from exumi_jax.training.state import OptimConfig
 
 __all__ = ["ModelConfig", "AblationConfig", "TrainerConfig", "PretrainConfig", "tpp_config"]
 
@@ -61,6 +62,16 @@ class TrainerConfig:
     eval_batches: int = 2
     eval_sample_steps: int = 10
     keep_checkpoints: int = 3
+
+    def optim(self) -> OptimConfig:
+        return OptimConfig(
+            lr=self.lr,
+            warmup_steps=self.warmup_steps,
+            max_steps=self.max_steps,
+            weight_decay=self.weight_decay,
+            grad_clip=self.grad_clip,
+            train_vae=self.train_vae,
+        )
 
     def __post_init__(self) -> None:
         if self.compute_dtype not in ("float32", "bfloat16"):

@@ -28,7 +28,7 @@ from exumi_jax.models.tpp import TPP
 from exumi_jax.training.checkpoint import Checkpointer
 from exumi_jax.training.config import PretrainConfig, tpp_config
 from exumi_jax.training.logger import MetricsLogger, save_panel
-from exumi_jax.training.state import OptimConfig, init_state, lr_schedule, make_optimizer
+from exumi_jax.training.state import init_state, lr_schedule, make_optimizer
 from exumi_jax.training.step import (
     ModelBinder,
     make_mesh,
@@ -137,18 +137,9 @@ def run(cfg: PretrainConfig, progress: bool = True, stop_at: int | None = None) 
     # ---------------------------------------------------------------- model, optimizer, state
     model = build_model(cfg)
     _, template, _ = nnx.split(model, nnx.Param, ...)
-    optim = OptimConfig(
-        lr=tr.lr,
-        warmup_steps=tr.warmup_steps,
-        max_steps=tr.max_steps,
-        weight_decay=tr.weight_decay,
-        grad_clip=tr.grad_clip,
-        train_vae=tr.train_vae,
-    )
-    graphdef, rest, state = init_state(
-        model, make_optimizer(optim, nnx.to_pure_dict(template)), tr.seed
-    )
-    tx = make_optimizer(optim, state["params"])
+    optim = tr.optim()
+    tx = make_optimizer(optim, nnx.to_pure_dict(template))
+    graphdef, rest, state = init_state(model, tx, tr.seed)
     bind = ModelBinder(graphdef, template, rest)
     dtype = jnp.bfloat16 if tr.compute_dtype == "bfloat16" else jnp.float32
     train_step = make_train_step(bind, tx, tr.ema_decay, dtype)
