@@ -3,7 +3,7 @@ import json
 import numpy as np
 import pytest
 
-from exumi_jax.hw.as5600 import AS5600, GripperCalibration
+from exumi_jax.hw.as5600 import AS5600, GripperCalibration, average_reading, run_calibration
 
 
 class FakeBus:
@@ -89,3 +89,59 @@ def test_reference_json_layout_round_trip(tmp_path):
     (tmp_path / "bad.json").write_text("{}")
     with pytest.raises(ValueError, match="bad.json"):
         GripperCalibration.from_json(tmp_path / "bad.json")
+
+
+class GripperBus:
+    """A fake bus whose reading follows the width the user was asked to set (wraps at 4095)."""
+
+    def __init__(self, raw_at_11cm=3700, counts_per_cm=95.0, noise=2.0):
+        self.raw0, self.k, self.noise = raw_at_11cm, counts_per_cm, noise
+        self.width_cm = 11.0
+        self.rng = np.random.default_rng(0)
+
+    def prompt(self, text):
+        self.width_cm = float(text.split(" to ")[1].split(" cm")[0])
+
+    def read_i2c_block_data(self, addr, reg, length):
+        raw = self.raw0 + self.k * (11.0 - self.width_cm) + self.rng.normal(0, self.noise)
+        raw = int(round(raw)) % 4096
+        return [raw >> 8, raw & 0xFF]
+
+
+def test_average_reading_is_wrap_safe():
+    class Wrap:
+        i = 0
+
+        def read_i2c_block_data(self, *a):
+            Wrap.i += 1
+            raw = (4094, 4095, 0, 1)[Wrap.i % 4]
+            return [raw >> 8, raw & 0xFF]
+
+    mean, spread, failed = average_reading(AS5600(Wrap()), samples=40, interval_s=0)
+    assert min(mean, 4096 - mean) < 1.0 and spread < 2.0 and failed == 0
+
+
+def test_interactive_calibration_across_the_wrap(tmp_path):
+    bus = GripperBus()  # 11 cm -> 3700, 1 cm -> 3700 + 950 = 4650 -> 554 after the wrap
+    calib = run_calibration(AS5600(bus), samples=15, prompt=bus.prompt, interval_s=0)
+    calib.to_json(tmp_path / "g.json")
+    back = GripperCalibration.from_json(tmp_path / "g.json")
+    doc = json.loads((tmp_path / "g.json").read_text())
+    assert len(doc["calibration"]) == 11 and doc["metadata"]["units"] == "m"
+    # 6 cm sits at 3700 + 475 = 4175 -> 79 on the wire
+    assert back.width(79) == pytest.approx(0.06, abs=5e-4)
+    assert back.width(np.array([3700, 554])) == pytest.approx([0.11, 0.01], abs=5e-4)
+
+
+def test_moving_gripper_is_asked_again():
+    bus = GripperBus(noise=60.0)
+    asked = []
+
+    def prompt(text):
+        asked.append(text)
+        bus.prompt(text)
+        bus.noise = 60.0 if len(asked) == 1 else 1.0  # still on the first try, then steady
+
+    calib = run_calibration(AS5600(bus), widths_cm=(11, 1), samples=15, prompt=prompt, interval_s=0)
+    assert len(asked) == 3 and "11 cm" in asked[1]
+    assert calib.width(3700) == pytest.approx(0.11, abs=5e-4)

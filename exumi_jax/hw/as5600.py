@@ -4,6 +4,9 @@ The AS5600 sits on I2C (address 0x36); its 12-bit RAW ANGLE is registers 0x0C (h
 0x0D (low byte). The bus is injected (``smbus2.SMBus`` on the board, a fake in tests). A reading
 of 0 is a valid angle; I/O errors are retried, counted and logged, never fatal.
 
+``python -m exumi_jax.hw.as5600 calibrate --bus 2 --out gripper.json`` walks the user through
+widths 11 cm .. 1 cm and writes the table (widths in metres).
+
 The gripper's travel can cross the 4095 -> 0 wrap of the 12-bit reading, so the calibration
 unwraps its table and every query: ``width(raw)`` maps a reading (or an array of readings) to
 metres; readings outside the calibrated range are clamped to it and flagged.
@@ -11,16 +14,29 @@ metres; readings outside the calibrated range are clamped to it and flagged.
 
 from __future__ import annotations
 
+import argparse
 import json
 import logging
 import os
+import sys
+import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
 
 import numpy as np
 
-__all__ = ["AS5600", "GripperCalibration", "I2CBus", "ADDRESS", "RAW_ANGLE_REG", "FULL_TURN"]
+__all__ = [
+    "AS5600",
+    "GripperCalibration",
+    "I2CBus",
+    "ADDRESS",
+    "RAW_ANGLE_REG",
+    "FULL_TURN",
+    "average_reading",
+    "run_calibration",
+]
 
 log = logging.getLogger(__name__)
 ADDRESS = 0x36
@@ -151,3 +167,100 @@ class GripperCalibration:
                 "%d gripper reading(s) outside the calibrated range were clamped", int(np.sum(out))
             )
         return float(w) if np.ndim(w) == 0 else w
+
+
+# -- interactive calibration ---------------------------------------------------------------
+
+
+def average_reading(
+    sensor: AS5600, samples: int = 20, interval_s: float = 0.01
+) -> tuple[float, float, int]:
+    """``(mean, spread, failed)`` of ``samples`` readings: a circular mean (safe across the
+    4095 -> 0 wrap) in raw counts, the circular standard deviation in counts, failed reads."""
+    vals, failed = [], 0
+    for _ in range(samples):
+        r = sensor.read_raw()
+        if r is None:
+            failed += 1
+        else:
+            vals.append(r)
+        if interval_s:
+            time.sleep(interval_s)
+    if not vals:
+        raise RuntimeError(f"AS5600 at 0x{sensor.address:02x}: every read failed")
+    ang = np.asarray(vals) * (2 * np.pi / FULL_TURN)
+    c, s = np.mean(np.cos(ang)), np.mean(np.sin(ang))
+    mean = (np.arctan2(s, c) % (2 * np.pi)) * FULL_TURN / (2 * np.pi)
+    spread = np.sqrt(max(0.0, -2 * np.log(max(np.hypot(c, s), 1e-12)))) * FULL_TURN / (2 * np.pi)
+    return float(mean), float(spread), failed
+
+
+def run_calibration(
+    sensor: AS5600,
+    widths_cm: Sequence[float] = tuple(range(11, 0, -1)),
+    samples: int = 20,
+    prompt: Callable[[str], object] = input,
+    interval_s: float = 0.01,
+    max_spread: float = 8.0,
+    metadata: dict | None = None,
+) -> GripperCalibration:
+    """Prompt for each width (cm), average ``samples`` readings, return the calibration.
+
+    A width whose readings spread more than ``max_spread`` counts (the gripper moved) is asked
+    again. Raises ValueError if the table is not monotonic (a width was skipped or mis-set).
+    """
+    points = []
+    for w in widths_cm:
+        while True:
+            prompt(f"Set the gripper to {w:g} cm and hold it, then press Enter: ")
+            mean, spread, failed = average_reading(sensor, samples, interval_s)
+            if spread <= max_spread:
+                break
+            print(f"  readings spread {spread:.1f} counts (> {max_spread}): hold still, again")
+        print(f"  {w:5.1f} cm -> raw {mean:7.1f} (spread {spread:.1f}, {failed} failed reads)")
+        points.append((w / 100.0, mean))
+    meta = {
+        "device": "AS5600",
+        "address": sensor.address,
+        "samples_per_width": samples,
+        "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        **(metadata or {}),
+    }
+    return GripperCalibration.from_points(points, meta)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m exumi_jax.hw.as5600")
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    cal = sub.add_parser("calibrate", help="interactive width calibration (11 cm .. 1 cm)")
+    cal.add_argument("--bus", type=int, required=True, help="I2C bus number (e.g. 2)")
+    cal.add_argument("--out", required=True, help="output JSON (widths in metres)")
+    cal.add_argument("--samples", type=int, default=20, help="readings averaged per width")
+    cal.add_argument("--address", type=lambda v: int(v, 0), default=ADDRESS)
+    rd = sub.add_parser("read", help="print raw readings (and widths with --calib)")
+    rd.add_argument("--bus", type=int, required=True)
+    rd.add_argument("--calib", default=None)
+    rd.add_argument("--count", type=int, default=20)
+    args = ap.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    sensor = AS5600.open(args.bus, **({"address": args.address} if args.cmd == "calibrate" else {}))
+    if args.cmd == "read":
+        calib = GripperCalibration.from_json(args.calib) if args.calib else None
+        for _ in range(args.count):
+            r = sensor.read_raw()
+            w = f"  {calib.width(r) * 100:6.2f} cm" if calib is not None and r is not None else ""
+            print(f"raw {r}{w}")
+            time.sleep(0.1)
+        return 0
+    try:
+        calib = run_calibration(sensor, samples=args.samples, metadata={"bus": args.bus})
+    except (ValueError, RuntimeError) as err:
+        print(f"calibration FAILED: {err}", file=sys.stderr)
+        return 1
+    calib.to_json(args.out)
+    print(f"wrote {args.out} ({len(calib.widths)} points, metres)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
