@@ -111,7 +111,7 @@ def test_sensor_check_passes_and_saves_references(tmp_path):
     left, right = FakeSensor("tactile_left"), FakeSensor("tactile_right")
     rep = check_sensors(left, right, tmp_path, prompt=_prompter(left, right), frames=3)
     assert rep["left"]["pressed"] > 20 and rep["left"]["other"] < 3
-    ref = cv2.imread(str(tmp_path / "tactile_right" / "ref.png"))
+    ref = cv2.imread(str(tmp_path / "tactile_right" / "camera_calibration" / "ref.png"))
     assert ref.shape == REF.shape and np.abs(ref.astype(int) - REF).mean() < 2
 
 

@@ -8,7 +8,7 @@ counted as a gap (``counters.gaps``), never filled with a duplicated frame.
 ``python -m exumi_jax.hw.tactile_camera check --left /dev/video0 --right /dev/video2 --out DIR``
 asks the user to press each sensor in turn and verifies the press is seen by the camera of
 that side (catching swapped cables), then saves each sensor's no-contact reference frame as
-``DIR/tactile_{left,right}/ref.png`` for calibration.
+``DIR/tactile_{left,right}/camera_calibration/ref.png`` (the 9DTact calibration layout).
 """
 
 from __future__ import annotations
@@ -211,7 +211,7 @@ def check_sensors(
             )
     if out_dir is not None:
         for side, ref in refs.items():
-            d = Path(out_dir) / f"tactile_{side}"
+            d = Path(out_dir) / f"tactile_{side}" / "camera_calibration"
             d.mkdir(parents=True, exist_ok=True)
             cv2.imwrite(str(d / "ref.png"), ref)
         report["saved"] = str(out_dir)
@@ -224,7 +224,11 @@ def main(argv: list[str] | None = None) -> int:
     ck = sub.add_parser("check", help="press each sensor; verify sides; save reference frames")
     ck.add_argument("--left", required=True, help="left sensor camera (device or video file)")
     ck.add_argument("--right", required=True, help="right sensor camera")
-    ck.add_argument("--out", default="calibration", help="where tactile_{left,right}/ref.png go")
+    ck.add_argument(
+        "--out",
+        default="calibration",
+        help="calibration folder: tactile_{left,right}/camera_calibration/ref.png",
+    )
     ck.add_argument("--frames", type=int, default=10)
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")

@@ -1,4 +1,4 @@
-"""Synthetic raw sessions with known ground truth (the end-to-end fixture for processing).
+"""Synthetic ArUco sweep videos with a known AR-to-camera latency (latency fixture).
 
 ``render_sweep`` writes a latency-calibration video: a printed ArUco marker seen by the
 gripper camera while the gripper sweeps side to side, and the AR poses of that motion stamped
@@ -9,6 +9,7 @@ where the marker is occluded (dropped detections). The true latency is returned 
 from __future__ import annotations
 
 import os
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import cv2
@@ -48,7 +49,7 @@ class SweepTruth:
     occluded: np.ndarray  # (F,) bool
 
 
-def sweep_motion(cfg: SweepConfig) -> callable:
+def sweep_motion(cfg: SweepConfig) -> Callable[[np.ndarray], np.ndarray]:
     """``x(t)`` (m) of the gripper on the camera clock: a few incommensurate sines, so no
     shift of the signal looks like another (no periodic ambiguity)."""
     rng = np.random.default_rng(cfg.seed)
@@ -64,11 +65,12 @@ def sweep_motion(cfg: SweepConfig) -> callable:
     return x
 
 
-def render_sweep(path: str | os.PathLike, cfg: SweepConfig | None = None) -> SweepTruth:
-    """Write the sweep video at ``path`` (mp4, creation time = ``cfg.start``) and return truth."""
-    cfg = cfg or SweepConfig()
+def render_sweep_video(
+    path: str | os.PathLike, cfg: SweepConfig, x_of: Callable[[np.ndarray], np.ndarray]
+) -> tuple[np.ndarray, np.ndarray]:
+    """Write the sweep video (creation time ``cfg.start``); ``x_of(t)`` is the gripper's
+    sideways position (m) at camera time t. Returns ``(frame_times, occluded)``."""
     rng = np.random.default_rng(cfg.seed + 1)
-    x_of = sweep_motion(cfg)
     n_frames = int(round(cfg.seconds * cfg.fps))
     frame_times = cfg.start + np.arange(n_frames) / cfg.fps
     occluded = rng.random(n_frames) < cfg.occluded_share
@@ -100,14 +102,32 @@ def render_sweep(path: str | os.PathLike, cfg: SweepConfig | None = None) -> Swe
         writer.write(cv2.cvtColor(frame, cv2.COLOR_GRAY2BGR))
     writer.release()
     set_mp4_creation_time(path, cfg.start)
+    return frame_times, occluded
+
+
+def _board_times(
+    t0: float, t1: float, hz: float, jitter: float, rng: np.random.Generator
+) -> np.ndarray:
+    """Receipt times on the board clock: a regular rate with jitter, strictly increasing."""
+    n = int((t1 - t0) * hz)
+    t = t0 + np.arange(n) / hz + rng.normal(0, jitter, n)
+    t.sort()
+    keep = np.concatenate([[True], np.diff(t) > 1e-6])
+    return t[keep]
+
+
+def render_sweep(path: str | os.PathLike, cfg: SweepConfig | None = None) -> SweepTruth:
+    """Write the sweep video at ``path`` and return its AR stream (board clock) with the truth."""
+    cfg = cfg or SweepConfig()
+    rng = np.random.default_rng(cfg.seed + 2)
+    x_of = sweep_motion(cfg)
+    frame_times, occluded = render_sweep_video(path, cfg, x_of)
     # AR stream: sampled on the board clock from 2 s before to 2 s after the video
-    n_pose = int((cfg.seconds + 4) * cfg.pose_hz)
-    tb = cfg.start - 2 + np.arange(n_pose) / cfg.pose_hz
-    tb = tb + rng.normal(0, cfg.packet_jitter, n_pose)
-    tb.sort()
+    tb = _board_times(
+        cfg.start - 2, cfg.start + cfg.seconds + 2, cfg.pose_hz, cfg.packet_jitter, rng
+    )
     t_event = tb - cfg.latency  # what the board stamps at tb happened at tb - latency
-    pos = np.stack([x_of(t_event), 0.01 * np.sin(t_event - cfg.start), np.full(n_pose, 1.2)], -1)
+    pos = np.stack([x_of(t_event), 0.01 * np.sin(t_event - cfg.start), np.full(len(tb), 1.2)], -1)
     pos = pos + rng.normal(0, cfg.pose_noise, pos.shape)
-    quat = np.tile([0.0, 0.0, 0.0, 1.0], (n_pose, 1))
-    pose = np.concatenate([pos, quat], 1)
+    pose = np.concatenate([pos, np.tile([0.0, 0.0, 0.0, 1.0], (len(tb), 1))], 1)
     return SweepTruth(cfg.latency, tb, pose, frame_times, occluded)

@@ -1,0 +1,52 @@
+"""Raw session -> dataset, with the data-usability report.
+
+    python -m experiments.process_session session=DIR out=dataset.zarr [latency_s=0.087]
+        [resolution=224] [rgb_resolution=224] [min_frames=30] [max_pose_gap_s=0.1] ...
+
+Every key of :class:`exumi_jax.data.session.ProcessConfig` can be set. Appends to ``out`` if
+it exists (re-running is idempotent). Writes ``DIR/processed/report.json`` (and
+``latency.json`` + plot when the latency is fitted here) and prints the report table.
+Exits 1 with a one-line error naming the file at fault when the session is unusable.
+"""
+
+from __future__ import annotations
+
+import sys
+from dataclasses import dataclass
+
+import hydra
+from omegaconf import DictConfig
+
+from exumi_jax.config import ConfigError, register_schema, to_dataclass
+from exumi_jax.data.session import ProcessConfig, SessionError, format_report, process_session
+from exumi_jax.data.store import StoreError
+
+
+@dataclass
+class ProcessSessionConfig(ProcessConfig):
+    session: str = "???"
+    out: str = "???"
+
+
+register_schema("process_session_schema", ProcessSessionConfig)
+
+
+def run(cfg: ProcessSessionConfig) -> dict:
+    proc = ProcessConfig(**{k: getattr(cfg, k) for k in ProcessConfig.__dataclass_fields__})
+    report = process_session(cfg.session, cfg.out, proc)
+    print(format_report(report))
+    print(f"dataset: {cfg.out}; report: {cfg.session}/processed/report.json")
+    return report
+
+
+@hydra.main(config_path="../configs", config_name="process_session", version_base="1.3")
+def main(cfg: DictConfig) -> None:
+    try:
+        run(to_dataclass(cfg, ProcessSessionConfig))
+    except (ConfigError, SessionError, StoreError, ValueError, FileNotFoundError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        sys.exit(1)
+
+
+if __name__ == "__main__":
+    main()
