@@ -56,6 +56,7 @@ def validate_episode(
     episode: dict[str, np.ndarray],
     where: str = "episode",
     expected: dict[str, tuple[tuple[int, ...], np.dtype]] | None = None,
+    required: tuple[str, ...] | None = None,
 ) -> int:
     """Check an episode against the schema and return its length N.
 
@@ -64,13 +65,15 @@ def validate_episode(
       where: how to name the episode in errors (e.g. ``"episode 12 of out.zarr"``).
       expected: optional key -> (per-frame shape, dtype) that an existing store already holds;
         the episode must have exactly these keys with these shapes and dtypes.
+      required: the keys that must be present (default: all of ``EPISODE_KEYS``; a store
+        imported from a vision-only UMI dataset requires the keys it has).
 
     Raises:
       EpisodeValidationError: naming the episode, the key and (for values) the first bad frame.
     """
     if not isinstance(episode, dict):
         _fail(where, f"an episode must be a dict of arrays, got {type(episode).__name__}")
-    missing = [k for k in EPISODE_KEYS if k not in episode]
+    missing = [k for k in (EPISODE_KEYS if required is None else required) if k not in episode]
     if missing:
         _fail(where, f"missing required key(s) {missing}")
     n = None

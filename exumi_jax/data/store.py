@@ -225,7 +225,10 @@ class DatasetStore:
         self._require_writable()
         where = f"episode {self.num_episodes} of {self.path}"
         expected = self.frame_spec() if self._arrays else None
-        n = validate_episode(episode, where=where, expected=expected)
+        req = self.attrs.get("required_keys")
+        n = validate_episode(
+            episode, where=where, expected=expected, required=None if req is None else tuple(req)
+        )
         committed = self.num_frames
         if not self._arrays:
             for key, value in episode.items():

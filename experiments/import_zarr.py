@@ -1,0 +1,85 @@
+"""Import a UMI / reference-exUMI dataset, or export ours to UMI's layout.
+
+    python -m experiments.import_zarr src=SRC.zarr[.zip] out=dataset.zarr [tactile_order=auto]
+    python -m experiments.import_zarr src=ours.zarr out=umi.zarr.zip format=umi [lossless=true]
+
+``format=exumi`` (default) imports into our store (tactile channels converted to
+[grey, brighter, darker], missing timestamps synthesised from ``fps``); ``format=umi`` writes
+UMI's layout (JPEG-XL images, tactile as [darker, brighter, grey], demo start/end poses).
+Exits 1 with a one-line error naming the file at fault.
+"""
+
+from __future__ import annotations
+
+import sys
+from dataclasses import dataclass
+
+import hydra
+from omegaconf import DictConfig
+
+from exumi_jax.config import ConfigError, register_schema, to_dataclass
+from exumi_jax.data.convert import ConvertError, export_umi, import_dataset
+from exumi_jax.data.schema import EpisodeValidationError
+from exumi_jax.data.store import StoreError
+
+
+@dataclass
+class ImportZarrConfig:
+    src: str = "???"
+    out: str = "???"
+    format: str = "exumi"  # exumi: import into our store; umi: export to UMI's layout
+    tactile_order: str = "auto"  # auto | exumi | reference (source channel order, import)
+    fps: float = 59.94  # for sources without timestamps (UMI)
+    compression_level: int = 99  # JPEG-XL level of the UMI export
+    lossless: bool = False
+    overwrite: bool = False
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        if self.format not in ("exumi", "umi"):
+            raise ValueError(f"format must be exumi or umi, got {self.format!r}")
+        if self.tactile_order not in ("auto", "exumi", "reference"):
+            raise ValueError(
+                f"tactile_order must be auto|exumi|reference, got {self.tactile_order!r}"
+            )
+
+
+register_schema("import_zarr_schema", ImportZarrConfig)
+
+
+def run(cfg: ImportZarrConfig) -> dict:
+    if cfg.format == "umi":
+        res = export_umi(
+            cfg.src, cfg.out, cfg.compression_level, cfg.lossless, cfg.overwrite, cfg.progress
+        )
+        print(
+            f"exported {res['episodes']} episodes, {res['frames']} frames to {res['path']} (UMI layout)"
+        )
+        return res
+    res = import_dataset(cfg.src, cfg.out, cfg.tactile_order, cfg.fps, cfg.overwrite, cfg.progress)
+    print(f"imported {res['episodes']} episodes, {res['frames']} frames into {cfg.out}")
+    for c in res["conversions"]:
+        print(f"  {c}")
+    if res["missing_keys"]:
+        print(f"  the source has no {', '.join(res['missing_keys'])}")
+    return res
+
+
+@hydra.main(config_path="../configs", config_name="import_zarr", version_base="1.3")
+def main(cfg: DictConfig) -> None:
+    try:
+        run(to_dataclass(cfg, ImportZarrConfig))
+    except (
+        ConfigError,
+        ConvertError,
+        StoreError,
+        EpisodeValidationError,
+        FileNotFoundError,
+        FileExistsError,
+    ) as err:
+        print(f"error: {err}", file=sys.stderr)
+        sys.exit(1)
+
+
+if __name__ == "__main__":
+    main()

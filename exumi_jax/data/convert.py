@@ -1,0 +1,197 @@
+"""Import datasets written by UMI and the reference exUMI pipeline; export to UMI's layout.
+
+Both are zarr v2 replay buffers (often ``.zarr.zip``, images JPEG-XL via ``imagecodecs``).
+Differences handled here:
+
+- the reference exUMI pipeline stores ``data/tactile_combined`` as [darker, brighter, grey];
+  ours is [grey, brighter, darker] (DESIGN.md). Import detects the order (``auto``: from the
+  attributes, else from the data: the grey channel is the bright one) and reverses it; export
+  with ``format=umi`` writes the reference order back. The conversion is recorded in attrs.
+- UMI datasets have no ``timestamp``; import synthesises ``i / fps`` per episode and says so.
+- UMI datasets have no tactile images; the imported store then requires only the keys it has.
+- UMI reads ``robot0_demo_start_pose`` / ``robot0_demo_end_pose`` ((N, 6) pos + rotvec of the
+  episode's first / last frame); export writes them, import keeps them.
+
+Both directions stream one episode at a time (memory bounded by the largest episode).
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+from pathlib import Path
+
+import numpy as np
+import zarr
+from imagecodecs.numcodecs import Jpegxl
+from tqdm.auto import tqdm
+
+from exumi_jax.data.schema import EPISODE_KEYS, IMAGE_KEYS
+from exumi_jax.data.store import create_dataset, open_dataset
+
+__all__ = ["detect_tactile_order", "import_dataset", "export_umi", "ORDERS", "ConvertError"]
+
+ORDERS = {
+    "exumi": ["grey", "brighter", "darker"],
+    "reference": ["darker", "brighter", "grey"],
+}
+
+
+class ConvertError(ValueError):
+    pass
+
+
+def detect_tactile_order(ds, sample_frames: int = 64) -> str:
+    """``"exumi"`` or ``"reference"`` for ``data/tactile_combined`` of an open dataset."""
+    attrs = ds.attrs
+    tac = attrs.get("tactile")
+    rep = tac.get("representation") if isinstance(tac, dict) else None
+    order = attrs.get("tactile_channel_order") or rep
+    for name, chans in ORDERS.items():
+        if order == chans:
+            return name
+    n = ds.num_frames
+    idx = np.unique(np.linspace(0, n - 1, min(n, sample_frames)).astype(int))
+    arr = ds.array("tactile_combined")
+    means = np.mean([arr[int(i)].reshape(-1, 3).mean(0) for i in idx], axis=0)
+    k = int(np.argmax(means))
+    if k == 1 or means[k] < 2 * np.partition(means, 1)[1]:
+        raise ConvertError(
+            f"{ds.path}: cannot tell the tactile channel order from the data (channel means "
+            f"{np.round(means, 1).tolist()}); pass tactile_order=exumi|reference"
+        )
+    return "exumi" if k == 0 else "reference"
+
+
+def import_dataset(
+    src: str | os.PathLike,
+    out: str | os.PathLike,
+    tactile_order: str = "auto",
+    fps: float = 59.94,
+    overwrite: bool = False,
+    progress: bool = True,
+) -> dict:
+    """Copy ``src`` (UMI / exUMI zarr or .zarr.zip) into our store at ``out``; returns a summary."""
+    ds = open_dataset(src)
+    if ds.num_episodes == 0:
+        raise ConvertError(f"{src}: no episodes")
+    keys = ds.keys
+    has_tactile = "tactile_combined" in keys
+    order = None
+    if has_tactile:
+        order = detect_tactile_order(ds) if tactile_order == "auto" else tactile_order
+        if order not in ORDERS:
+            raise ConvertError(f"tactile_order must be auto|exumi|reference, got {tactile_order!r}")
+    required = [k for k in EPISODE_KEYS if k in keys or k == "timestamp"]
+    missing = [k for k in EPISODE_KEYS if k not in required]
+    conversions = []
+    if order == "reference":
+        conversions.append(
+            "tactile_combined channels reversed: [darker, brighter, grey] -> [grey, brighter, darker]"
+        )
+    if "timestamp" not in keys:
+        conversions.append(f"timestamp synthesised as frame_index / {fps} per episode")
+    attrs = {
+        "source": "import",
+        "imported_from": str(src),
+        "source_attrs": ds.attrs,
+        "conversions": conversions,
+        "required_keys": required,
+        "missing_keys": missing,
+        "fps": ds.attrs.get("fps", fps),
+    }
+    if has_tactile:
+        attrs["tactile"] = {**(ds.attrs.get("tactile") or {}), "representation": ORDERS["exumi"]}
+        attrs["tactile_source_channel_order"] = ORDERS[order]
+    store = create_dataset(out, attrs=attrs, overwrite=overwrite)
+    for i in tqdm(range(ds.num_episodes), desc="import", unit="episode", disable=not progress):
+        ep = ds.episode(i)
+        if order == "reference":
+            ep["tactile_combined"] = np.ascontiguousarray(ep["tactile_combined"][..., ::-1])
+        if "timestamp" not in ep:
+            n = len(next(iter(ep.values())))
+            ep["timestamp"] = np.arange(n, dtype=np.float64) / fps
+        for k, spec in EPISODE_KEYS.items():  # UMI writes some float keys as float64
+            if k in ep and ep[k].dtype != spec.dtype and np.issubdtype(spec.dtype, np.floating):
+                ep[k] = ep[k].astype(spec.dtype)
+        store.append_episode(ep)
+    summary = {
+        "episodes": store.num_episodes,
+        "frames": store.num_frames,
+        "tactile_order": order,
+        "conversions": conversions,
+        "missing_keys": missing,
+    }
+    store.close()
+    return summary
+
+
+def _demo_poses(ep: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    pose = np.concatenate([ep["robot0_eef_pos"], ep["robot0_eef_rot_axis_angle"]], 1).astype(
+        np.float64
+    )
+    return np.broadcast_to(pose[0], pose.shape).copy(), np.broadcast_to(pose[-1], pose.shape).copy()
+
+
+def export_umi(
+    src: str | os.PathLike,
+    out: str | os.PathLike,
+    compression_level: int = 99,
+    lossless: bool = False,
+    overwrite: bool = False,
+    progress: bool = True,
+) -> dict:
+    """Write our dataset ``src`` in UMI's layout at ``out`` (``.zarr.zip`` -> ZipStore).
+
+    Images are JPEG-XL (UMI's ``JpegXl(level=99)`` by default; ``lossless=True`` for an exact
+    copy), one frame per chunk; tactile channels in the reference order; demo start/end poses
+    added. Arrays are allocated at their final size first, so a ZipStore writes each chunk once.
+    """
+    ds = open_dataset(src)
+    out = Path(out)
+    if out.exists():
+        if not overwrite:
+            raise FileExistsError(f"{out} exists; pass overwrite=true to replace it")
+        shutil.rmtree(out) if out.is_dir() else out.unlink()
+    zstore = (
+        zarr.storage.ZipStore(str(out), mode="w")
+        if out.name.endswith(".zip")
+        else zarr.storage.DirectoryStore(str(out))
+    )
+    root = zarr.group(store=zstore, overwrite=True)
+    data, meta = root.create_group("data"), root.create_group("meta")
+    n = ds.num_frames
+    codec = Jpegxl(level=100 if lossless else compression_level, lossless=lossless, numthreads=1)
+    spec = dict(ds.frame_spec())
+    spec["robot0_demo_start_pose"] = spec["robot0_demo_end_pose"] = ((6,), np.dtype(np.float64))
+    arrays = {}
+    for key, (shape, dtype) in spec.items():
+        img = key in IMAGE_KEYS
+        arrays[key] = data.zeros(
+            key, shape=(n,) + tuple(shape), dtype=dtype,
+            chunks=(1,) + tuple(shape) if img else (max(1, n),) + tuple(shape),
+            compressor=codec if img else None,
+        )  # fmt: skip
+    lowdim: dict[str, list[np.ndarray]] = {k: [] for k in spec if k not in IMAGE_KEYS}
+    for i in tqdm(range(ds.num_episodes), desc="export umi", unit="episode", disable=not progress):
+        s, e = ds.episode_bounds(i)
+        ep = ds.episode(i)
+        ep["robot0_demo_start_pose"], ep["robot0_demo_end_pose"] = _demo_poses(ep)
+        if "tactile_combined" in ep:
+            ep["tactile_combined"] = np.ascontiguousarray(ep["tactile_combined"][..., ::-1])
+        for key in spec:
+            if key in IMAGE_KEYS:
+                arrays[key][s:e] = ep[key]
+            else:
+                lowdim[key].append(ep[key])
+    for key, parts in lowdim.items():  # one write per low-dim array (one chunk each)
+        arrays[key][:] = np.concatenate(parts)
+    meta.array("episode_ends", ds.episode_ends.astype(np.int64), compressor=None)
+    root.attrs.update({
+        "exported_from": str(src),
+        "tactile_channel_order": ORDERS["reference"],
+        "fps": ds.attrs.get("fps"),
+    })  # fmt: skip
+    if hasattr(zstore, "close"):
+        zstore.close()
+    return {"episodes": ds.num_episodes, "frames": n, "keys": sorted(spec), "path": str(out)}

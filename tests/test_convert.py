@@ -1,0 +1,140 @@
+import subprocess
+import sys
+import zipfile
+
+import numpy as np
+import pytest
+import zarr
+from imagecodecs.numcodecs import Jpegxl
+
+from exumi_jax.data.convert import ConvertError, export_umi, import_dataset
+from exumi_jax.data.store import create_dataset, open_dataset
+
+
+def _episode(n, seed, tactile=True):
+    rng = np.random.default_rng(seed)
+    ep = {
+        "camera0_rgb": rng.integers(0, 255, (n, 10, 14, 3), dtype=np.uint8),
+        "robot0_eef_pos": rng.normal(size=(n, 3)).astype(np.float32),
+        "robot0_eef_rot_axis_angle": rng.normal(size=(n, 3)).astype(np.float32),
+        "robot0_gripper_width": rng.uniform(0, 0.1, (n, 1)).astype(np.float32),
+    }
+    if tactile:  # ours: [grey, brighter, darker]: grey is bright, the others mostly zero
+        t = np.zeros((n, 10, 14, 3), np.uint8)
+        t[..., 0] = rng.integers(90, 200, (n, 10, 14))
+        t[:, 2:4, 3:6, 2] = rng.integers(0, 255, (n, 2, 3))
+        ep["tactile_combined"] = t
+    return ep
+
+
+def _write_reference_style(path, eps):
+    """As the reference exUMI pipeline writes: ZipStore, JPEG-XL, tactile [darker, brighter,
+    grey], no timestamp, demo start/end poses (float64), no attrs."""
+    store = zarr.storage.ZipStore(str(path), mode="w")
+    root = zarr.group(store=store)
+    data, meta = root.create_group("data"), root.create_group("meta")
+    cat = {k: np.concatenate([e[k] for e in eps]) for k in eps[0]}
+    if "tactile_combined" in cat:
+        cat["tactile_combined"] = cat["tactile_combined"][..., ::-1]
+    for e in eps:
+        e["demo"] = np.concatenate([e["robot0_eef_pos"], e["robot0_eef_rot_axis_angle"]], 1)
+    cat["robot0_demo_start_pose"] = np.concatenate(
+        [np.repeat(e["demo"][:1], len(e["demo"]), 0) for e in eps]
+    ).astype(np.float64)
+    for k, v in cat.items():
+        img = v.ndim == 4
+        data.array(
+            k, v, chunks=(1,) + v.shape[1:] if img else v.shape,
+            compressor=Jpegxl(level=100, lossless=True) if img else None,
+        )  # fmt: skip
+    meta.array("episode_ends", np.cumsum([len(e["camera0_rgb"]) for e in eps]).astype(np.int64))
+    store.close()
+
+
+def test_import_reference_exumi_zip(tmp_path):
+    eps = [_episode(n, n) for n in (5, 8)]
+    _write_reference_style(tmp_path / "ref.zarr.zip", [dict(e) for e in eps])
+    res = import_dataset(tmp_path / "ref.zarr.zip", tmp_path / "ours.zarr", progress=False)
+    assert res["tactile_order"] == "reference" and res["frames"] == 13
+    ds = open_dataset(tmp_path / "ours.zarr")
+    ep = ds.episode(1)
+    np.testing.assert_array_equal(ep["tactile_combined"], eps[1]["tactile_combined"])  # ours again
+    np.testing.assert_array_equal(ep["camera0_rgb"], eps[1]["camera0_rgb"])  # lossless JPEG-XL
+    np.testing.assert_allclose(ep["timestamp"], np.arange(8) / 59.94)
+    assert ep["robot0_demo_start_pose"].shape == (8, 6)  # extra keys are kept
+    a = ds.attrs
+    assert a["tactile_source_channel_order"] == ["darker", "brighter", "grey"]
+    assert any("reversed" in c for c in a["conversions"]) and any(
+        "timestamp" in c for c in a["conversions"]
+    )
+
+
+def test_import_vision_only_umi_requires_only_what_it_has(tmp_path):
+    _write_reference_style(tmp_path / "umi.zarr.zip", [_episode(6, 1, tactile=False)])
+    res = import_dataset(tmp_path / "umi.zarr.zip", tmp_path / "o.zarr", progress=False)
+    assert res["missing_keys"] == ["tactile_combined"] and res["tactile_order"] is None
+    assert "tactile_combined" not in open_dataset(tmp_path / "o.zarr").keys
+
+
+def test_ambiguous_channel_order_needs_to_be_told(tmp_path):
+    ep = _episode(4, 0)
+    ep["tactile_combined"][:] = 100  # all channels alike
+    ep["timestamp"] = np.arange(4.0)
+    store = create_dataset(tmp_path / "a.zarr")
+    store.append_episode(ep)
+    with pytest.raises(ConvertError, match="tactile_order=exumi|reference"):
+        import_dataset(tmp_path / "a.zarr", tmp_path / "b.zarr", progress=False)
+    res = import_dataset(
+        tmp_path / "a.zarr", tmp_path / "b.zarr", tactile_order="exumi", progress=False
+    )
+    assert res["conversions"] == []
+
+
+def test_export_umi_round_trip(tmp_path):
+    store = create_dataset(tmp_path / "ours.zarr", attrs={"fps": 30.0})
+    eps = []
+    for n in (4, 7):
+        ep = _episode(n, n)
+        ep["timestamp"] = 10.0 * n + np.arange(n) / 30.0
+        store.append_episode(ep)
+        eps.append(ep)
+    store.close()
+    out = tmp_path / "umi.zarr.zip"
+    res = export_umi(tmp_path / "ours.zarr", out, lossless=True, progress=False)
+    assert res["frames"] == 11 and zipfile.is_zipfile(out)
+    names = zipfile.ZipFile(out).namelist()
+    assert len(names) == len(set(names))  # every chunk written once (no duplicate zip entries)
+    root = zarr.open_group(
+        zarr.storage.ZipStore(str(out), mode="r"), mode="r"
+    )  # plain zarr, as UMI
+    assert isinstance(root["data/camera0_rgb"].compressor, Jpegxl)
+    assert root["data/camera0_rgb"].chunks == (1, 10, 14, 3)
+    tac = root["data/tactile_combined"][4:]
+    np.testing.assert_array_equal(tac, eps[1]["tactile_combined"][..., ::-1])  # reference order
+    start = root["data/robot0_demo_start_pose"][4:]
+    np.testing.assert_allclose(start[-1, :3], eps[1]["robot0_eef_pos"][0])
+    end = root["data/robot0_demo_end_pose"][:4]
+    np.testing.assert_allclose(end[0, 3:], eps[0]["robot0_eef_rot_axis_angle"][-1])
+    assert root["meta/episode_ends"][:].tolist() == [4, 11]
+    # and back: the export's attrs say the order, the import reverses it again
+    res = import_dataset(out, tmp_path / "back.zarr", progress=False)
+    back = open_dataset(tmp_path / "back.zarr").episode(1)
+    np.testing.assert_array_equal(back["tactile_combined"], eps[1]["tactile_combined"])
+    np.testing.assert_array_equal(back["timestamp"], eps[1]["timestamp"])
+    with pytest.raises(FileExistsError):
+        export_umi(tmp_path / "ours.zarr", out, progress=False)
+
+
+def test_cli(tmp_path):
+    _write_reference_style(tmp_path / "r.zarr.zip", [_episode(5, 2)])
+    cmd = [sys.executable, "-m", "experiments.import_zarr", f"src={tmp_path / 'r.zarr.zip'}"]
+    r = subprocess.run(
+        cmd + [f"out={tmp_path / 'o.zarr'}", "progress=false"], capture_output=True, text=True
+    )
+    assert r.returncode == 0, r.stderr
+    assert "channels reversed" in r.stdout
+    r = subprocess.run(
+        [sys.executable, "-m", "experiments.import_zarr", f"src={tmp_path / 'none.zarr'}", f"out={tmp_path / 'x.zarr'}"],
+        capture_output=True, text=True,
+    )  # fmt: skip
+    assert r.returncode == 1 and "none.zarr" in r.stderr.strip().splitlines()[-1]
