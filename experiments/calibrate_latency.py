@@ -10,7 +10,6 @@ both curves before and after alignment. Exits 1 with a one-line reason when the 
 
 from __future__ import annotations
 
-import sys
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -18,7 +17,7 @@ import hydra
 import numpy as np
 from omegaconf import DictConfig
 
-from exumi_jax.config import ConfigError, register_schema, to_dataclass
+from exumi_jax.config import register_schema, run_or_exit
 from exumi_jax.data.latency import AXES, LatencyError, calibrate_latency
 from exumi_jax.data.video_meta import VideoError
 
@@ -80,11 +79,7 @@ def run(cfg: CalibrateLatencyConfig) -> dict:
 
 @hydra.main(config_path="../configs", config_name="calibrate_latency", version_base="1.3")
 def main(cfg: DictConfig) -> None:
-    try:
-        run(to_dataclass(cfg, CalibrateLatencyConfig))
-    except (ConfigError, LatencyError, VideoError) as err:
-        print(f"error: {err}", file=sys.stderr)
-        sys.exit(1)
+    run_or_exit(run, cfg, CalibrateLatencyConfig, (LatencyError, VideoError), code=1)
 
 
 if __name__ == "__main__":

@@ -11,13 +11,12 @@ Exits 1 with a one-line error naming the file at fault.
 
 from __future__ import annotations
 
-import sys
 from dataclasses import dataclass
 
 import hydra
 from omegaconf import DictConfig
 
-from exumi_jax.config import ConfigError, register_schema, to_dataclass
+from exumi_jax.config import register_schema, run_or_exit
 from exumi_jax.data.convert import ConvertError, export_umi, import_dataset
 from exumi_jax.data.schema import EpisodeValidationError
 from exumi_jax.data.store import StoreError
@@ -67,18 +66,13 @@ def run(cfg: ImportZarrConfig) -> dict:
 
 @hydra.main(config_path="../configs", config_name="import_zarr", version_base="1.3")
 def main(cfg: DictConfig) -> None:
-    try:
-        run(to_dataclass(cfg, ImportZarrConfig))
-    except (
-        ConfigError,
-        ConvertError,
-        StoreError,
-        EpisodeValidationError,
-        FileNotFoundError,
-        FileExistsError,
-    ) as err:
-        print(f"error: {err}", file=sys.stderr)
-        sys.exit(1)
+    run_or_exit(
+        run,
+        cfg,
+        ImportZarrConfig,
+        (ConvertError, StoreError, EpisodeValidationError, FileNotFoundError, FileExistsError),
+        code=1,
+    )
 
 
 if __name__ == "__main__":

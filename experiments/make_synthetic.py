@@ -8,13 +8,12 @@ Writes a UMI-style zarr replay buffer at ``out`` and prints a summary. Every key
 
 from __future__ import annotations
 
-import sys
 from dataclasses import dataclass
 
 import hydra
 from omegaconf import DictConfig
 
-from exumi_jax.config import ConfigError, register_schema, to_dataclass
+from exumi_jax.config import register_schema, run_or_exit
 from exumi_jax.data.synthetic import SyntheticConfig, generate_dataset
 
 
@@ -50,11 +49,7 @@ def run(cfg: MakeSyntheticConfig) -> dict:
 
 @hydra.main(config_path="../configs", config_name="make_synthetic", version_base="1.3")
 def main(cfg: DictConfig) -> None:
-    try:
-        run(to_dataclass(cfg, MakeSyntheticConfig))
-    except (ConfigError, FileExistsError, FileNotFoundError) as err:
-        print(f"error: {err}", file=sys.stderr)
-        sys.exit(2)
+    run_or_exit(run, cfg, MakeSyntheticConfig, (FileExistsError, FileNotFoundError), code=2)
 
 
 if __name__ == "__main__":

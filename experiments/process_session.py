@@ -11,13 +11,12 @@ Exits 1 with a one-line error naming the file at fault when the session is unusa
 
 from __future__ import annotations
 
-import sys
 from dataclasses import dataclass
 
 import hydra
 from omegaconf import DictConfig
 
-from exumi_jax.config import ConfigError, register_schema, to_dataclass
+from exumi_jax.config import register_schema, run_or_exit
 from exumi_jax.data.session import ProcessConfig, SessionError, format_report, process_session
 from exumi_jax.data.store import StoreError
 
@@ -41,11 +40,13 @@ def run(cfg: ProcessSessionConfig) -> dict:
 
 @hydra.main(config_path="../configs", config_name="process_session", version_base="1.3")
 def main(cfg: DictConfig) -> None:
-    try:
-        run(to_dataclass(cfg, ProcessSessionConfig))
-    except (ConfigError, SessionError, StoreError, ValueError, FileNotFoundError) as err:
-        print(f"error: {err}", file=sys.stderr)
-        sys.exit(1)
+    run_or_exit(
+        run,
+        cfg,
+        ProcessSessionConfig,
+        (SessionError, StoreError, ValueError, FileNotFoundError),
+        code=1,
+    )
 
 
 if __name__ == "__main__":

@@ -9,13 +9,15 @@ problems as one :class:`ConfigError` line.
 
 from __future__ import annotations
 
+import sys
+from collections.abc import Callable
 from typing import Any, TypeVar
 
 from hydra.core.config_store import ConfigStore
 from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
-__all__ = ["ConfigError", "register_schema", "to_dataclass"]
+__all__ = ["ConfigError", "register_schema", "to_dataclass", "run_or_exit"]
 
 T = TypeVar("T")
 
@@ -45,3 +47,19 @@ def to_dataclass(cfg: DictConfig | dict[str, Any], cls: type[T]) -> T:
     if not isinstance(obj, cls):  # pragma: no cover - OmegaConf contract
         raise ConfigError(f"config did not build a {cls.__name__}")
     return obj
+
+
+def run_or_exit(
+    fn: Callable[[T], Any],
+    cfg: DictConfig,
+    cls: type[T],
+    errors: tuple[type[BaseException], ...] = (),
+    code: int = 1,
+) -> Any:
+    """Entry-point body: bind ``cfg`` to ``cls``, call ``fn``; a ConfigError or one of
+    ``errors`` ends the process with a one-line ``error: ...`` on stderr and exit ``code``."""
+    try:
+        return fn(to_dataclass(cfg, cls))
+    except (ConfigError, *errors) as err:
+        print(f"error: {err}", file=sys.stderr)
+        sys.exit(code)
