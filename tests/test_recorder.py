@@ -148,3 +148,31 @@ def test_record_cli_runs_and_refuses_to_overwrite(tmp_path, capsys):
     assert "gripper" not in doc["streams"]
     assert main(args) == 1
     assert "already holds a session" in capsys.readouterr().err
+
+
+def test_ctrl_c_stops_every_stream_and_closes_files(tmp_path, monkeypatch):
+    vid = _video(tmp_path / "v.mp4")
+    cams = {"tactile_left": TactileCamera(CameraConfig(vid, loop=True), "tactile_left")}
+    cfg = RecorderConfig(out=str(tmp_path / "s"), chunk_s=60.0, status_every_s=0.3)
+    pose = PoseReceiver(port=0, host="127.0.0.1")
+    rec = Recorder(cfg, pose=pose, encoder=AS5600(FakeBus()), cameras=cams)
+    real = Recorder.update_status
+    calls = {"n": 0}
+
+    def update_status(self):  # the main thread's loop: Ctrl-C lands here
+        calls["n"] += 1
+        if calls["n"] == 3:
+            raise KeyboardInterrupt
+        return real(self)
+
+    monkeypatch.setattr(Recorder, "update_status", update_status)
+    out = io.StringIO()
+    doc = rec.run(None, out=out)  # no duration: only Ctrl-C ends it
+    assert "Ctrl-C" in out.getvalue() and doc["status"] == "stopped" and not doc["faults"]
+    # chunks were still open (chunk_s=60): closing flushed them, nothing is lost
+    root = tmp_path / "s" / "streams"
+    grip = read_npz_stream(root / "gripper")["time"]
+    assert len(grip) == doc["streams"]["gripper"]["written"] > 20
+    frames = list(iter_video_stream(root / "tactile_left"))
+    assert len(frames) == doc["streams"]["tactile_left"]["written"] > 10
+    assert not pose.alive

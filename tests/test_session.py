@@ -145,3 +145,15 @@ def test_cli(processed, tmp_path):
         cmd[:3] + [f"session={tmp_path / 'nope'}"] + cmd[4:], capture_output=True, text=True
     )
     assert r.returncode == 1 and "nope: no such session folder" in r.stderr
+
+
+def test_truncated_video_is_a_reported_drop(session, tmp_path):
+    root, _ = session
+    s = tmp_path / "s"
+    shutil.copytree(root, s)
+    v = s / "videos" / "demo_002.mp4"
+    v.write_bytes(v.read_bytes()[: v.stat().st_size // 2])  # a copy cut short, as by a full card
+    rep = process_session(s, tmp_path / "ds.zarr", CFG)
+    reasons = {d["video"]: d["reason"] for d in rep["demos"]}
+    assert reasons["demo_000.mp4"] == "" and reasons["demo_002.mp4"]
+    assert "creation time" in reasons["demo_002.mp4"] or "demo_002.mp4" in reasons["demo_002.mp4"]
