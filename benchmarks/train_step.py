@@ -1,4 +1,4 @@
-"""TPP train-step cost: median step time, samples/s, peak RSS, achieved FLOP/s vs a matmul ceiling.
+"""TPP train-step cost: median step time, samples/s, peak RSS, model FLOP/s vs a matmul ceiling.
 
     python benchmarks/train_step.py --model paper --batch 1 8
     python benchmarks/train_step.py --model tiny --batch 8 --loader
@@ -21,6 +21,32 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+
+
+def model_flops(model_cfg: dict, batch: dict, dtype: str) -> float:
+    """FLOPs of one loss + gradient, without rematerialisation, counted by XLA on an unrolled
+    copy of the model: XLA's cost analysis counts a loop body once, and the step runs its
+    transformer layers as a rolled ``lax.scan`` when ``remat`` is on."""
+    import jax
+    from flax import nnx
+
+    from exumi_jax.config import to_dataclass
+    from exumi_jax.training.config import PretrainConfig
+    from exumi_jax.training.pretrain import build_model
+
+    plain = {**model_cfg}
+    for part in ("vae", "fusion", "diffusion"):
+        plain[part] = {**plain.get(part, {}), "remat": False}
+    cfg = to_dataclass({"model": plain, "trainer": {"compute_dtype": dtype}}, PretrainConfig)
+    model = build_model(cfg)
+    graphdef, params, rest = nnx.split(model, nnx.Param, ...)
+
+    def grad(p, b, key):
+        return jax.grad(lambda p: nnx.merge(graphdef, p, rest).loss(b, key)[0])(p)
+
+    cost = jax.jit(grad).lower(params, batch, jax.random.key(0)).compile().cost_analysis()
+    cost = cost[0] if isinstance(cost, list) else cost
+    return float(cost.get("flops", float("nan"))) if cost else float("nan")
 
 
 def child(model_name: str, batch: int, steps: int, dtype: str) -> dict:
@@ -63,9 +89,7 @@ def child(model_name: str, batch: int, steps: int, dtype: str) -> dict:
     t0 = time.perf_counter()
     compiled = step.lower(state, b).compile()
     compile_s = time.perf_counter() - t0
-    cost = compiled.cost_analysis()
-    cost = cost[0] if isinstance(cost, list) else cost
-    flops = float(cost.get("flops", float("nan"))) if cost else float("nan")
+    temp_gb = compiled.memory_analysis().temp_size_in_bytes / 1e9
     times = []
     for _ in range(steps):
         t0 = time.perf_counter()
@@ -81,6 +105,9 @@ def child(model_name: str, batch: int, steps: int, dtype: str) -> dict:
     for _ in range(5):
         mm(x).block_until_ready()
     ceiling = 5 * 2 * n**3 / (time.perf_counter() - t0)
+    peak_rss_gb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6  # before FLOP count
+    del state
+    flops = model_flops(model_cfg, b, dtype)
     med = statistics.median(times[1:] if len(times) > 1 else times)
     return {
         "model": model_name,
@@ -90,7 +117,8 @@ def child(model_name: str, batch: int, steps: int, dtype: str) -> dict:
         "compile_s": compile_s,
         "median_step_s": med,
         "samples_per_s": batch / med,
-        "peak_rss_gb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6,
+        "peak_rss_gb": peak_rss_gb,
+        "xla_temp_gb": temp_gb,
         "step_gflop": flops / 1e9,
         "achieved_gflops": flops / med / 1e9,
         "matmul_ceiling_gflops": ceiling / 1e9,
@@ -162,7 +190,8 @@ def main() -> None:
         print(
             f"model={r['model']} batch={b} {r['dtype']} on {r['device']}: params {r['params_M']:.1f} M, "
             f"median step {r['median_step_s']:.3f} s, {r['samples_per_s']:.2f} samples/s, "
-            f"peak RSS {r['peak_rss_gb']:.2f} GB, {r['step_gflop']:.1f} GFLOP/step, "
+            f"peak RSS {r['peak_rss_gb']:.2f} GB (XLA temporaries {r['xla_temp_gb']:.2f} GB), "
+            f"{r['step_gflop']:.1f} model GFLOP/step (no remat), "
             f"{r['achieved_gflops']:.1f} GFLOP/s = {r['achieved_gflops'] / r['matmul_ceiling_gflops']:.0%} "
             f"of the {r['matmul_ceiling_gflops']:.1f} GFLOP/s matmul ceiling (compile {r['compile_s']:.0f} s)"
         )

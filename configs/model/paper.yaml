@@ -3,7 +3,7 @@
 name: paper
 resolution: 224
 rgb_resolution: 224
-vae: {base_channels: 128, channel_mult: [1, 1, 2, 2, 4], latent_channels: 16, blocks: 1, remat: true}
+vae: {base_channels: 128, channel_mult: [1, 1, 2, 2, 4], latent_channels: 16, blocks: 1, remat: false}
 fusion: {width: 768, depth: 12, decoder_depth: 12, heads: 12, patch_size: 1, max_mask_ratio: 0.5, max_offset: 64, remat: true}
 diffusion: {width: 1024, depth: 6, train_steps: 1000, sample_steps: 100}
 rgb_width: 64

@@ -13,7 +13,7 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
-from exumi_jax.models.layers import AdaLNBlock, timestep_embedding
+from exumi_jax.models.layers import AdaLNBlock, BlockStack, timestep_embedding
 
 __all__ = ["DiffusionConfig", "CosineSchedule", "DenoiserMLP", "ddim_sample"]
 
@@ -21,12 +21,13 @@ __all__ = ["DiffusionConfig", "CosineSchedule", "DenoiserMLP", "ddim_sample"]
 @dataclass
 class DiffusionConfig:
     """Attributes: width/depth of the per-token MLP head; train_steps of the noise schedule;
-    sample_steps of DDIM at evaluation."""
+    sample_steps of DDIM at evaluation; remat: recompute the head's activations in backward."""
 
     width: int = 256
     depth: int = 3
     train_steps: int = 1000
     sample_steps: int = 10
+    remat: bool = False
 
 
 class CosineSchedule:
@@ -65,7 +66,9 @@ class DenoiserMLP(nnx.Module):
         self.inp = nnx.Linear(token_dim, w, rngs=rngs, dtype=dtype)
         self.cond = nnx.Linear(cond_dim, w, rngs=rngs, dtype=dtype)
         self.time = nnx.Linear(w, w, rngs=rngs, dtype=dtype)
-        self.blocks = nnx.List([AdaLNBlock(w, rngs=rngs, dtype=dtype) for _ in range(cfg.depth)])
+        self.blocks = BlockStack(
+            lambda r: AdaLNBlock(w, rngs=r, dtype=dtype), cfg.depth, rngs=rngs, remat=cfg.remat
+        )
         self.final_norm = nnx.LayerNorm(w, use_scale=False, use_bias=False, rngs=rngs, dtype=dtype)
         self.final_ada = nnx.Linear(
             w,
@@ -89,8 +92,7 @@ class DenoiserMLP(nnx.Module):
         temb = self.time(jax.nn.silu(timestep_embedding(t, self.width)))[:, None, :]
         c = self.cond(cond) + temb
         h = self.inp(x_t)
-        for blk in self.blocks:
-            h = blk(h, c)
+        h = self.blocks(h, c)
         shift, scale = jnp.split(self.final_ada(jax.nn.silu(c)), 2, axis=-1)
         return self.out(self.final_norm(h) * (1 + scale) + shift)
 

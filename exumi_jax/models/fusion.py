@@ -24,7 +24,7 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
-from exumi_jax.models.layers import Mlp, TransformerBlock, apply_block
+from exumi_jax.models.layers import BlockStack, Mlp, TransformerBlock
 
 __all__ = ["FusionConfig", "FusionTransformer"]
 
@@ -73,15 +73,12 @@ class FusionTransformer(nnx.Module):
         self.null_history = _init((d,), rngs)
         self.null_action = _init((d,), rngs)
         self.query = _init((d,), rngs)
-        self.encoder = nnx.List(
-            [TransformerBlock(d, cfg.heads, rngs=rngs, dtype=dtype) for _ in range(cfg.depth)]
-        )
-        self.decoder = nnx.List(
-            [
-                TransformerBlock(d, cfg.heads, rngs=rngs, dtype=dtype)
-                for _ in range(cfg.decoder_depth)
-            ]
-        )
+
+        def block(r: nnx.Rngs) -> TransformerBlock:
+            return TransformerBlock(d, cfg.heads, rngs=r, dtype=dtype)
+
+        self.encoder = BlockStack(block, cfg.depth, rngs=rngs, remat=cfg.remat)
+        self.decoder = BlockStack(block, cfg.decoder_depth, rngs=rngs, remat=cfg.remat)
         self.enc_norm = nnx.LayerNorm(d, rngs=rngs, dtype=dtype)
         self.out_norm = nnx.LayerNorm(d, rngs=rngs, dtype=dtype)
 
@@ -135,9 +132,7 @@ class FusionTransformer(nnx.Module):
             a = jnp.where(ma[..., None], self.mask_token[...] + self.type_emb[...][2], a)
         r = (rgb + self.type_emb[...][0])[:, None, :]
         x = jnp.concatenate([r, h, a], axis=1)
-        for blk in self.encoder:
-            x = apply_block(blk, x, remat=self.cfg.remat)
-        return self.enc_norm(x)
+        return self.enc_norm(self.encoder(x))
 
     def decode(self, enc: jax.Array, future_offsets: jax.Array) -> jax.Array:
         """Conditioning ``(B, T_f N, D)`` for every future token."""
@@ -145,9 +140,7 @@ class FusionTransformer(nnx.Module):
         q = self.query[...] + self.spatial[...][None, None] + self._time(future_offsets)[:, :, None]
         q = q.reshape(b, tf * self.n, -1) + self.type_emb[...][3]
         x = jnp.concatenate([enc, q], axis=1)
-        for blk in self.decoder:
-            x = apply_block(blk, x, remat=self.cfg.remat)
-        return self.out_norm(x[:, enc.shape[1] :])
+        return self.out_norm(self.decoder(x)[:, enc.shape[1] :])
 
     def pooled(self, enc: jax.Array, history_tokens: int) -> jax.Array:
         """Mean of the encoder outputs over the history tokens: ``(B, D)``."""

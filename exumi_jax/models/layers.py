@@ -4,19 +4,78 @@ sinusoidal embeddings. Shapes: tokens ``(B, L, D)``; conditioning vectors ``(B, 
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from typing import Any
+
 import jax
 import jax.numpy as jnp
 from flax import nnx
 
-__all__ = ["apply_block", "Mlp", "TransformerBlock", "AdaLNBlock", "timestep_embedding", "modulate"]
+__all__ = [
+    "BlockStack",
+    "scan_frames",
+    "Mlp",
+    "TransformerBlock",
+    "AdaLNBlock",
+    "timestep_embedding",
+    "modulate",
+]
 
 
-def apply_block(block: nnx.Module, *args, remat: bool = False):
-    """``block(*args)``, optionally rematerialised (activations recomputed in the backward pass
-    instead of stored: the paper-size VAE at 224 x 224 otherwise keeps tens of GB alive)."""
-    if remat:
-        return nnx.remat(lambda b, *a: b(*a))(block, *args)
-    return block(*args)
+class BlockStack(nnx.Module):
+    """``depth`` blocks of one kind, parameters stacked on a leading axis, applied in order with
+    ``jax.lax.scan``: ``x = block_i(x, *args)``.
+
+    With ``remat`` each block's activations are recomputed in the backward pass, keeping only
+    the ``(B, L, D)`` carry per block. The rolled scan is what makes that save memory on
+    XLA:CPU: an unrolled chain of checkpointed blocks is scheduled there so that the recomputed
+    activations live as long as stored ones would (measured: the same temp memory with and
+    without remat), while a scanned body is recomputed inside its own iteration (paper size:
+    10.3 -> 3.4 GB of temporaries). Without ``remat`` the scan is unrolled.
+    """
+
+    def __init__(self, make: Callable[[nnx.Rngs], nnx.Module], depth: int, *, rngs: nnx.Rngs,
+                 remat: bool = False):  # fmt: skip
+        self.depth, self.remat = depth, remat
+        layers = None
+        if depth:
+            blocks = [make(rngs) for _ in range(depth)]
+            graphdef, _ = nnx.split(blocks[0])
+            states = [nnx.split(b)[1] for b in blocks]
+            layers = nnx.merge(graphdef, jax.tree.map(lambda *xs: jnp.stack(xs), *states))
+        self.layers = nnx.data(layers)
+
+    def __call__(self, x: jax.Array, *args: jax.Array) -> jax.Array:
+        if self.layers is None:
+            return x
+        graphdef, state = nnx.split(self.layers)
+
+        def body(carry, layer_state):
+            return nnx.merge(graphdef, layer_state)(carry, *args), None
+
+        if self.remat:
+            x, _ = jax.lax.scan(jax.checkpoint(body), x, state)
+        else:  # unrolled: ~10 % faster on CPU than a rolled loop, same parameters
+            x, _ = jax.lax.scan(body, x, state, unroll=self.depth)
+        return x
+
+
+def scan_frames(fn: Callable[[jax.Array], Any], frames: jax.Array, remat: bool) -> Any:
+    """``fn`` over ``frames (B, T, ...)`` -> outputs with a ``(B, T, ...)`` layout.
+
+    Without ``remat``: one call on the ``(B * T, ...)`` batch (largest convolutions). With
+    ``remat``: one checkpointed call per frame, so an accelerator's scheduler can hold one
+    frame's activations at a time in the backward pass. Not a ``lax.scan``: on XLA:CPU a
+    convolution's weight gradient inside a loop body is ~100x slower (measured: 274 s instead
+    of 3.6 s for the paper VAE encoder on 2 frames), and the CPU scheduler does not reduce
+    memory for unrolled checkpoints either, so ``model=paper`` keeps ``vae.remat`` off on CPU.
+    """
+    b, t = frames.shape[:2]
+    if not remat:
+        out = fn(frames.reshape((b * t,) + frames.shape[2:]))
+        return jax.tree.map(lambda o: o.reshape((b, t) + o.shape[1:]), out)
+    outs = [jax.checkpoint(fn)(frames[:, i]) for i in range(t)]
+    return jax.tree.map(lambda *o: jnp.stack(o, axis=1), *outs)
 
 
 def timestep_embedding(t: jax.Array, dim: int, max_period: float = 10_000.0) -> jax.Array:

@@ -33,6 +33,7 @@ from flax import nnx
 
 from exumi_jax.models.diffusion import CosineSchedule, DenoiserMLP, DiffusionConfig, ddim_sample
 from exumi_jax.models.fusion import FusionConfig, FusionTransformer
+from exumi_jax.models.layers import scan_frames
 from exumi_jax.models.vae import VAE, VAEConfig, kl_divergence
 
 __all__ = ["TPPConfig", "TPP", "RGBEncoder"]
@@ -130,17 +131,12 @@ class TPP(nnx.Module):
         )
 
     def _encode_frames(self, frames: jax.Array) -> tuple[jax.Array, jax.Array]:
-        b, t = frames.shape[:2]
-        mean, logvar = self.vae.encode(rearrange(frames, "b t h w c -> (b t) h w c"))
-        return (
-            rearrange(mean, "(b t) h w c -> b t h w c", b=b, t=t),
-            rearrange(logvar, "(b t) h w c -> b t h w c", b=b, t=t),
-        )
+        """``(B, T, H, W, 3)`` -> ``(mean, logvar)`` each ``(B, T, h, w, C)``."""
+        return scan_frames(self.vae.encode, frames, self.cfg.vae.remat)
 
     def _decode_frames(self, z: jax.Array) -> jax.Array:
-        b, t = z.shape[:2]
-        x = self.vae.decode(rearrange(z, "b t h w c -> (b t) h w c"))
-        return rearrange(x, "(b t) h w c -> b t h w c", b=b, t=t)
+        """``(B, T, h, w, C)`` -> ``(B, T, H, W, 3)``."""
+        return scan_frames(self.vae.decode, z, self.cfg.vae.remat)
 
     @staticmethod
     def offsets(frame_indices: jax.Array) -> tuple[jax.Array, jax.Array]:

@@ -14,15 +14,14 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
-from exumi_jax.models.layers import apply_block
-
 __all__ = ["VAEConfig", "VAE", "kl_divergence"]
 
 
 @dataclass
 class VAEConfig:
     """Attributes: base_channels; channel_mult per level (levels - 1 downsamplings);
-    latent_channels; blocks per level."""
+    latent_channels; blocks per level; remat: recompute activations in the backward pass, one
+    frame at a time (see ``layers.scan_frames``; no memory gain on XLA:CPU)."""
 
     base_channels: int = 32
     channel_mult: list[int] = field(default_factory=lambda: [1, 2, 2])
@@ -77,13 +76,12 @@ class Encoder(nnx.Module):
         self.mid = ResBlock(c, c, rngs=rngs, dtype=dtype)
         self.norm = nnx.GroupNorm(c, num_groups=_groups(c), rngs=rngs)
         self.out = nnx.Conv(c, 2 * cfg.latent_channels, (3, 3), rngs=rngs, dtype=dtype)
-        self.remat = cfg.remat
 
     def __call__(self, x):
         h = self.stem(x)
         for level, down in zip(self.blocks, self.downs, strict=True):
             for blk in level:
-                h = apply_block(blk, h, remat=self.remat)
+                h = blk(h)
             if down is not None:
                 h = down(h)
         h = self.mid(h)
@@ -109,13 +107,12 @@ class Decoder(nnx.Module):
         self.ups = nnx.List(ups)
         self.norm = nnx.GroupNorm(c, num_groups=_groups(c), rngs=rngs)
         self.out = nnx.Conv(c, 3, (3, 3), rngs=rngs, dtype=dtype)
-        self.remat = cfg.remat
 
     def __call__(self, z):
         h = self.mid(self.stem(z))
         for level, up in zip(self.blocks, self.ups, strict=True):
             for blk in level:
-                h = apply_block(blk, h, remat=self.remat)
+                h = blk(h)
             if up is not None:
                 b, hh, ww, cc = h.shape
                 h = up(jax.image.resize(h, (b, 2 * hh, 2 * ww, cc), "nearest"))

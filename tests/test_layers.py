@@ -1,0 +1,61 @@
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import nnx
+
+from exumi_jax.models.layers import AdaLNBlock, BlockStack, TransformerBlock, scan_frames
+
+
+def _unstacked(stack: BlockStack, i: int) -> nnx.Module:
+    graphdef, state = nnx.split(stack.layers)
+    return nnx.merge(graphdef, jax.tree.map(lambda a: a[i], state))
+
+
+def test_block_stack_is_the_blocks_in_order_and_remat_changes_nothing():
+    x = jax.random.normal(jax.random.key(0), (2, 7, 12))
+    stack = BlockStack(lambda r: TransformerBlock(12, 3, rngs=r), 3, rngs=nnx.Rngs(0))
+    want = x
+    for i in range(3):
+        want = _unstacked(stack, i)(want)
+    np.testing.assert_allclose(stack(x), want, rtol=1e-5, atol=1e-5)
+    assert stack.layers.attn.query.kernel[...].shape[0] == 3  # stacked parameters
+
+    def loss(m, x):
+        return jnp.sum(jnp.sin(m(x)))
+
+    g_plain = nnx.grad(loss)(stack, x)
+    stack.remat = True
+    g_remat = nnx.grad(loss)(stack, x)
+    np.testing.assert_allclose(stack(x), want, rtol=1e-5, atol=1e-5)
+    for a, b in zip(jax.tree.leaves(g_plain), jax.tree.leaves(g_remat), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6)
+
+
+def test_block_stack_with_a_condition_and_zero_depth():
+    x = jax.random.normal(jax.random.key(1), (2, 5, 8))
+    c = jax.random.normal(jax.random.key(2), (2, 1, 8))
+    stack = BlockStack(lambda r: AdaLNBlock(8, rngs=r), 2, rngs=nnx.Rngs(1))
+    assert stack(x, c).shape == x.shape
+    np.testing.assert_array_equal(
+        BlockStack(lambda r: AdaLNBlock(8, rngs=r), 0, rngs=nnx.Rngs(1))(x, c), x
+    )
+
+
+def test_scan_frames_equals_the_batched_call_with_gradients():
+    conv = nnx.Conv(3, 5, (3, 3), rngs=nnx.Rngs(0))
+    frames = jax.random.normal(jax.random.key(3), (2, 3, 9, 7, 3))
+
+    def fn(x):
+        return conv(x), jnp.mean(x, axis=(1, 2))
+
+    a = scan_frames(fn, frames, remat=False)
+    b = scan_frames(fn, frames, remat=True)
+    assert a[0].shape == (2, 3, 9, 7, 5) and a[1].shape == (2, 3, 3)
+    for u, v in zip(a, b, strict=True):
+        np.testing.assert_allclose(u, v, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(a[0][1, 2], conv(frames[1, 2][None])[0], rtol=1e-5, atol=1e-6)
+    grad = [
+        jax.grad(lambda f, r=r: jnp.sum(scan_frames(fn, f, r)[0] ** 2))(frames)
+        for r in (False, True)
+    ]
+    np.testing.assert_allclose(grad[0], grad[1], rtol=1e-4, atol=1e-5)
