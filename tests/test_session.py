@@ -157,3 +157,23 @@ def test_truncated_video_is_a_reported_drop(session, tmp_path):
     reasons = {d["video"]: d["reason"] for d in rep["demos"]}
     assert reasons["demo_000.mp4"] == "" and reasons["demo_002.mp4"]
     assert "creation time" in reasons["demo_002.mp4"] or "demo_002.mp4" in reasons["demo_002.mp4"]
+
+
+def test_sub_second_video_starts_override_the_mp4_header(session, tmp_path):
+    root, truth = session
+    s = tmp_path / "s"
+    shutil.copytree(root, s)
+    shutil.rmtree(s / "processed", ignore_errors=True)
+    sweep_start = truth.demo_starts[0] - 2 - 8  # the fixture's sweep: 8 s, then a 2 s pause
+    starts = {"sweep.mp4": sweep_start + 0.05, "demo_000.mp4": truth.demo_starts[0] + 0.25}
+    (tmp_path / "starts.json").write_text(json.dumps(starts))
+    cfg = ProcessConfig(**{**CFG.__dict__, "video_starts": str(tmp_path / "starts.json")})
+    rep = process_session(s, tmp_path / "ds.zarr", cfg)
+    # camera times 50 ms later -> the board is 50 ms less behind them
+    assert abs(rep["latency_s"] - (truth.latency - 0.05)) < 1e-3
+    ep = open_dataset(tmp_path / "ds.zarr").episode(0)
+    assert ep["timestamp"][0] == pytest.approx(truth.demo_starts[0] + 0.25, abs=1e-6)
+    (tmp_path / "bad.json").write_text("[1, 2]")
+    bad = ProcessConfig(**{**CFG.__dict__, "video_starts": str(tmp_path / "bad.json")})
+    with pytest.raises(SessionError, match="bad.json"):
+        process_session(s, tmp_path / "ds2.zarr", bad)

@@ -70,6 +70,9 @@ class ProcessConfig:
     marker_id: int | None = None
     axis: str = "x"
     intrinsics: str | None = None
+    # JSON {video file name: unix start s}: sub-second video starts (GoPro timecode, QR sync)
+    # overriding the MP4 header, whose creation time has 1 s resolution
+    video_starts: str | None = None
     progress: bool = True
 
     def __post_init__(self) -> None:
@@ -113,7 +116,28 @@ def _monotonic(name: str, data: dict[str, np.ndarray], notes: list[str]) -> dict
     return {k: v[keep] for k, v in data.items()}
 
 
-def load_latency(root: Path, pose_t: np.ndarray, pose: np.ndarray, cfg: ProcessConfig) -> dict:
+def load_video_starts(path: str | None) -> dict[str, float]:
+    """``{file name: unix start s}`` from ``path`` (None: empty); SessionError when malformed."""
+    if path is None:
+        return {}
+    p = Path(path)
+    try:
+        doc = json.loads(p.read_text())
+        starts = {str(k): float(v) for k, v in doc.items()}
+    except (OSError, ValueError, AttributeError, TypeError) as err:
+        raise SessionError(
+            f"{p}: not a JSON object of video name -> start seconds ({err})"
+        ) from err
+    bad = [k for k, v in starts.items() if not np.isfinite(v)]
+    if bad:
+        raise SessionError(f"{p}: non-finite start for {bad}")
+    return starts
+
+
+def load_latency(
+    root: Path, pose_t: np.ndarray, pose: np.ndarray, cfg: ProcessConfig,
+    starts: dict[str, float] | None = None,
+) -> dict:  # fmt: skip
     """The session latency: ``cfg.latency_s``, else ``processed/latency.json``, else fitted
     on ``latency_calibration/*.mp4`` (written to ``processed/latency.json`` + PNG)."""
     if cfg.latency_s is not None:
@@ -131,6 +155,7 @@ def load_latency(root: Path, pose_t: np.ndarray, pose: np.ndarray, cfg: ProcessC
         doc = calibrate_latency(
             sweeps[0], pose_t, pose, cached, axis=cfg.axis, marker_id=cfg.marker_id,
             intrinsics=cfg.intrinsics, progress=cfg.progress,
+            video_start=(starts or {}).get(sweeps[0].name),
         )  # fmt: skip
     except (LatencyError, VideoError) as err:
         raise SessionError(f"latency calibration failed: {err}") from err
@@ -251,9 +276,11 @@ def process_demo(
     cfg: ProcessConfig,
     existing: set[tuple[float, int]],
     report: DemoReport,
+    starts: dict[str, float] | None = None,
 ) -> dict[str, np.ndarray] | None:
     """One demo -> an episode dict, or raises DemoDropped. None when already in the dataset."""
-    start = mp4_creation_time(video)
+    start = (starts or {}).get(video.name)
+    start = mp4_creation_time(video) if start is None else start
     if start is None:
         raise DemoDropped("no creation time in the video container")
     pts, rgb = [], []
@@ -383,7 +410,8 @@ def process_session(
     else:
         ctrl_tf = ControllerTransform.reference()
         notes.append(f"{cpath} missing: the reference device's controller->TCP transform is used")
-    latency = load_latency(root, pose["time"], pose["pose"], cfg)
+    starts = load_video_starts(cfg.video_starts)
+    latency = load_latency(root, pose["time"], pose["pose"], cfg, starts)
 
     out = Path(out)
     store = (
@@ -398,7 +426,7 @@ def process_session(
         rep = DemoReport(video.name, kept=False)
         try:
             ep = process_demo(
-                video, streams, latency["latency_s"], calib, ctrl_tf, cfg, existing, rep
+                video, streams, latency["latency_s"], calib, ctrl_tf, cfg, existing, rep, starts
             )
             if ep is None:
                 rep.kept, rep.reason = True, "already in the dataset"
