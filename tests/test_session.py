@@ -9,15 +9,17 @@ import sys
 import cv2
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
 from exumi_jax.data.session import ProcessConfig, SessionError, process_session
 from exumi_jax.data.store import open_dataset
-from exumi_jax.data.synthetic_session import (
-    SessionConfig,
-    SessionTruth,
-    make_session,
-    rotation_error_deg,
-)
+from exumi_jax.data.synthetic_session import SessionConfig, SessionTruth, make_session
+
+
+def rotation_error_deg(rv_a, rv_b):
+    """Angle (deg) between rotation vectors, row by row."""
+    return np.rad2deg((Rotation.from_rotvec(rv_a).inv() * Rotation.from_rotvec(rv_b)).magnitude())
+
 
 CFG = ProcessConfig(resolution=64, rgb_resolution=48, progress=False)
 

@@ -63,6 +63,7 @@ class MarkerTrack:
     marker_id: int | None
     units: str
     fps: float
+    video_start: float  # unix s of the first frame's presentation time 0
 
 
 @dataclass
@@ -169,7 +170,7 @@ def track_marker(
     x = np.array([_marker_x(c, marker_size, intr) for _, c in hits], np.float64)
     keep = np.isfinite(x)
     return MarkerTrack(
-        times[keep], x[keep], frames, marker_id, "m" if intr else "px", fps or math.nan
+        times[keep], x[keep], frames, marker_id, "m" if intr else "px", fps or math.nan, video_start
     )
 
 
@@ -321,8 +322,6 @@ def calibrate_latency(
     """
     if axis not in AXES:
         raise LatencyError(f"axis must be one of {sorted(AXES)}, got {axis!r}")
-    if video_start is None:
-        video_start = mp4_creation_time(video)
     track = track_marker(
         video, video_start, marker_id, dictionary, intrinsics, marker_size, progress
     )
@@ -363,7 +362,7 @@ def calibrate_latency(
         "fps": track.fps,
         "axis": axis,
         "video": str(video),
-        "video_start": video_start,
+        "video_start": track.video_start,
         "search_range_s": list(fit.search_range),
         "evaluations": fit.evaluations,
         "overlap_samples": fit.overlap,

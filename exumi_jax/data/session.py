@@ -36,9 +36,19 @@ from exumi_jax.data.store import create_dataset, open_dataset
 from exumi_jax.data.video_meta import VideoError, iter_frames, mp4_creation_time
 from exumi_jax.hw.as5600 import GripperCalibration
 from exumi_jax.hw.controller import ControllerTransform
-from exumi_jax.hw.streams import read_npz_stream, read_video_times
+from exumi_jax.hw.streams import iter_video_chunk, read_npz_stream, read_video_times
 
-__all__ = ["ProcessConfig", "SessionError", "DemoDropped", "process_session", "load_latency"]
+__all__ = [
+    "ProcessConfig",
+    "SessionError",
+    "DemoDropped",
+    "DemoReport",
+    "process_session",
+    "process_demo",
+    "load_latency",
+    "load_video_starts",
+    "format_report",
+]
 
 log = logging.getLogger(__name__)
 SIDES = ("left", "right")
@@ -182,11 +192,10 @@ def _load_tactile(root: Path, side: str, cfg: ProcessConfig, notes: list[str]) -
     except (FileNotFoundError, ValueError) as err:
         raise SessionError(f"{cal_dir}: unusable tactile calibration ({err})") from err
     # the first frames of the stream must look like this sensor's reference (wrong sensor?)
-    cap = cv2.VideoCapture(str(chunks[0][0]))
-    ok, frame = cap.read()
-    cap.release()
-    if not ok:
-        raise SessionError(f"{chunks[0][0]}: cannot decode the tactile video")
+    try:
+        _, frame = next(iter_video_chunk(*chunks[0]))
+    except (StopIteration, ValueError) as err:
+        raise SessionError(f"{chunks[0][0]}: cannot decode the tactile video") from err
     if frame.shape[:2] != calib.row_index.shape:
         raise SessionError(
             f"{chunks[0][0]}: frames are {frame.shape[1]}x{frame.shape[0]} but the calibration "
@@ -252,17 +261,14 @@ def _tactile_frames(tac: _Tactile, need: np.ndarray, cfg: ProcessConfig) -> dict
     for mp4, times in tac.chunks:
         lo, hi = base, base + len(times)
         if any(lo <= i < hi for i in want):
-            cap = cv2.VideoCapture(str(mp4))
-            for j in range(len(times)):
-                ok, frame = cap.read()
-                if not ok:
-                    cap.release()
-                    raise SessionError(f"{mp4}: {j} frames decoded, {len(times)} times recorded")
-                if lo + j in want:
-                    grey = tactile.to_gray(tactile.rectify_crop(frame, tac.calib))
-                    rep = tactile.representation(grey, tac.ref_gray, cfg.tactile_scale)
-                    out[lo + j] = cv2.resize(rep, half, interpolation=cv2.INTER_AREA)
-            cap.release()
+            try:
+                for j, (_, frame) in enumerate(iter_video_chunk(mp4, times)):
+                    if lo + j in want:
+                        grey = tactile.to_gray(tactile.rectify_crop(frame, tac.calib))
+                        rep = tactile.representation(grey, tac.ref_gray, cfg.tactile_scale)
+                        out[lo + j] = cv2.resize(rep, half, interpolation=cv2.INTER_AREA)
+            except ValueError as err:  # frame/time count mismatch, named by the reader
+                raise SessionError(str(err)) from err
         base = hi
     return out
 
@@ -434,9 +440,7 @@ def process_session(
                 rep.episode = store.append_episode(ep)
                 rep.kept = True
                 existing.add((round(float(ep["timestamp"][0]), 6), len(ep["timestamp"])))
-        except DemoDropped as err:
-            rep.reason = str(err)
-        except VideoError as err:
+        except (DemoDropped, VideoError) as err:
             rep.reason = str(err)
         demos.append(rep)
     sources = list(store.attrs.get("sessions", []))
@@ -481,6 +485,3 @@ def format_report(report: dict) -> str:
     )
     rows += [f"note: {n}" for n in report["notes"]]
     return "\n".join(rows)
-
-
-__all__ += ["format_report", "DemoReport", "process_demo"]

@@ -21,13 +21,12 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from exumi_jax import geometry
 from exumi_jax.assets import SENSOR_LEFT
 from exumi_jax.data.synthetic_sweep import (
     SweepConfig,
-    _board_times,
+    board_times,
     render_sweep_video,
     sweep_motion,
 )
@@ -169,7 +168,7 @@ def make_session(root: str | Path, cfg: SessionConfig | None = None) -> SessionT
     # -- board side: AR poses, encoder, tactile cameras (stamped latency late) --------------
     streams = root / "streams"
     t0b, t1b = cfg.start + cfg.latency, t_end + cfg.latency
-    tb = _board_times(t0b, t1b, cfg.pose_hz, 0.001, rng)
+    tb = board_times(t0b, t1b, cfg.pose_hz, 0.001, rng)
     if cfg.tracking_gap_demo is not None:
         g0 = starts[cfg.tracking_gap_demo] + 1.0 + cfg.latency
         tb = tb[(tb < g0) | (tb > g0 + 0.5)]
@@ -192,7 +191,7 @@ def make_session(root: str | Path, cfg: SessionConfig | None = None) -> SessionT
         pw.append(time=t, pose=np.concatenate([p, q]), recording=True)
     pw.close()
 
-    tg = _board_times(t0b, t1b, cfg.gripper_hz, 0.0005, rng)
+    tg = board_times(t0b, t1b, cfg.gripper_hz, 0.0005, rng)
     raw = RAW_AT_11CM + COUNTS_PER_M * (0.11 - SessionTruth.width(tg - cfg.latency))
     raw = np.round(raw + rng.normal(0, 1.0, raw.shape)).astype(np.int64) % FULL_TURN
     gw = NpzChunkWriter(streams / "gripper", {"time": np.float64, "raw": np.uint16}, cfg.chunk_s)
@@ -203,7 +202,7 @@ def make_session(root: str | Path, cfg: SessionConfig | None = None) -> SessionT
     ref = cv2.imread(str(SENSOR_LEFT / "camera_calibration" / "ref.png")).astype(np.float32)
     press = cv2.imread(str(SENSOR_LEFT / "camera_calibration" / "sample.png")).astype(np.float32)
     for k, side in enumerate(("left", "right")):
-        tt = _board_times(t0b + 0.013 * k, t1b, cfg.tactile_fps, 0.001, rng)
+        tt = board_times(t0b + 0.013 * k, t1b, cfg.tactile_fps, 0.001, rng)
         vw = VideoChunkWriter(streams / f"tactile_{side}", cfg.tactile_fps, cfg.chunk_s)
         for t in tt:
             c = float(SessionTruth.contact(t - cfg.latency))
@@ -222,10 +221,3 @@ def make_session(root: str | Path, cfg: SessionConfig | None = None) -> SessionT
     }
     (root / "session.json").write_text(json.dumps(doc, indent=2, default=str))
     return truth
-
-
-# keep the rotation helper close for tests comparing orientations
-def rotation_error_deg(rv_a: np.ndarray, rv_b: np.ndarray) -> np.ndarray:
-    """Angle (deg) between rotation vectors, elementwise over the leading axis."""
-    d = Rotation.from_rotvec(rv_a).inv() * Rotation.from_rotvec(rv_b)
-    return np.rad2deg(d.magnitude())

@@ -17,7 +17,14 @@ import numpy as np
 
 from exumi_jax.data.video_meta import set_mp4_creation_time
 
-__all__ = ["SweepConfig", "SweepTruth", "sweep_motion", "render_sweep"]
+__all__ = [
+    "SweepConfig",
+    "SweepTruth",
+    "sweep_motion",
+    "render_sweep",
+    "render_sweep_video",
+    "board_times",
+]
 
 
 @dataclass
@@ -105,7 +112,7 @@ def render_sweep_video(
     return frame_times, occluded
 
 
-def _board_times(
+def board_times(
     t0: float, t1: float, hz: float, jitter: float, rng: np.random.Generator
 ) -> np.ndarray:
     """Receipt times on the board clock: a regular rate with jitter, strictly increasing."""
@@ -123,7 +130,7 @@ def render_sweep(path: str | os.PathLike, cfg: SweepConfig | None = None) -> Swe
     x_of = sweep_motion(cfg)
     frame_times, occluded = render_sweep_video(path, cfg, x_of)
     # AR stream: sampled on the board clock from 2 s before to 2 s after the video
-    tb = _board_times(
+    tb = board_times(
         cfg.start - 2, cfg.start + cfg.seconds + 2, cfg.pose_hz, cfg.packet_jitter, rng
     )
     t_event = tb - cfg.latency  # what the board stamps at tb happened at tb - latency

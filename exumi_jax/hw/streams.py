@@ -30,6 +30,7 @@ __all__ = [
     "VideoChunkWriter",
     "list_chunks",
     "read_npz_stream",
+    "iter_video_chunk",
     "iter_video_stream",
     "read_video_times",
 ]
@@ -244,24 +245,27 @@ def read_video_times(directory: str | os.PathLike) -> list[tuple[Path, np.ndarra
     return out
 
 
-def iter_video_stream(directory: str | os.PathLike) -> Iterator[tuple[float, np.ndarray]]:
-    """Yield ``(board time s, frame (H, W, 3) uint8 BGR)`` over a camera stream, streaming.
+def iter_video_chunk(mp4: Path, times: np.ndarray) -> Iterator[tuple[float, np.ndarray]]:
+    """Yield ``(time, frame (H, W, 3) uint8 BGR)`` of one camera chunk; raises naming the chunk
+    when its video holds fewer or more frames than its times."""
+    cap = cv2.VideoCapture(str(mp4))
+    try:
+        n = 0
+        while True:
+            ok, frame = cap.read()
+            if not ok:
+                break
+            if n >= len(times):
+                raise ValueError(f"{mp4}: more frames than the {len(times)} times")
+            yield float(times[n]), frame
+            n += 1
+        if n != len(times):
+            raise ValueError(f"{mp4}: {n} frames decoded, {len(times)} times recorded")
+    finally:
+        cap.release()
 
-    Raises naming the chunk when its video holds fewer or more frames than its times.
-    """
+
+def iter_video_stream(directory: str | os.PathLike) -> Iterator[tuple[float, np.ndarray]]:
+    """Yield ``(board time s, frame (H, W, 3) uint8 BGR)`` over a camera stream, streaming."""
     for mp4, times in read_video_times(directory):
-        cap = cv2.VideoCapture(str(mp4))
-        try:
-            n = 0
-            while True:
-                ok, frame = cap.read()
-                if not ok:
-                    break
-                if n >= len(times):
-                    raise ValueError(f"{mp4}: more frames than the {len(times)} times")
-                yield float(times[n]), frame
-                n += 1
-            if n != len(times):
-                raise ValueError(f"{mp4}: {n} frames decoded, {len(times)} times recorded")
-        finally:
-            cap.release()
+        yield from iter_video_chunk(mp4, times)

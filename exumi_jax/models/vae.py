@@ -55,24 +55,31 @@ class ResBlock(nnx.Module):
         return h + (self.skip(x) if self.skip is not None else x)
 
 
+def _levels(chans: list[int], blocks: int, stride: int, *, rngs: nnx.Rngs, dtype=None):
+    """ResBlocks per level and the 3x3 conv between levels (``stride`` 2 down, 1 after an
+    upsample): ``(nnx.List of levels, nnx.List of convs or None after the last, channels)``."""
+    levels, between = [], []
+    c = chans[0]
+    for i, co in enumerate(chans):
+        level = []
+        for _ in range(blocks):
+            level.append(ResBlock(c, co, rngs=rngs, dtype=dtype))
+            c = co
+        levels.append(nnx.List(level))
+        last = i == len(chans) - 1
+        between.append(
+            None
+            if last
+            else nnx.Conv(c, c, (3, 3), strides=(stride, stride), rngs=rngs, dtype=dtype)
+        )
+    return nnx.List(levels), nnx.List(between), c
+
+
 class Encoder(nnx.Module):
     def __init__(self, cfg: VAEConfig, *, rngs: nnx.Rngs, dtype=None):
         chans = [cfg.base_channels * m for m in cfg.channel_mult]
         self.stem = nnx.Conv(3, chans[0], (3, 3), rngs=rngs, dtype=dtype)
-        blocks, downs = [], []
-        c = chans[0]
-        for i, co in enumerate(chans):
-            level = []
-            for _ in range(cfg.blocks):
-                level.append(ResBlock(c, co, rngs=rngs, dtype=dtype))
-                c = co
-            blocks.append(nnx.List(level))
-            last = i == len(chans) - 1
-            downs.append(
-                None if last else nnx.Conv(c, c, (3, 3), strides=(2, 2), rngs=rngs, dtype=dtype)
-            )
-        self.blocks = nnx.List(blocks)
-        self.downs = nnx.List(downs)
+        self.blocks, self.downs, c = _levels(chans, cfg.blocks, 2, rngs=rngs, dtype=dtype)
         self.mid = ResBlock(c, c, rngs=rngs, dtype=dtype)
         self.norm = nnx.GroupNorm(c, num_groups=_groups(c), rngs=rngs)
         self.out = nnx.Conv(c, 2 * cfg.latent_channels, (3, 3), rngs=rngs, dtype=dtype)
@@ -94,17 +101,7 @@ class Decoder(nnx.Module):
         c = chans[0]
         self.stem = nnx.Conv(cfg.latent_channels, c, (3, 3), rngs=rngs, dtype=dtype)
         self.mid = ResBlock(c, c, rngs=rngs, dtype=dtype)
-        blocks, ups = [], []
-        for i, co in enumerate(chans):
-            level = []
-            for _ in range(cfg.blocks):
-                level.append(ResBlock(c, co, rngs=rngs, dtype=dtype))
-                c = co
-            blocks.append(nnx.List(level))
-            last = i == len(chans) - 1
-            ups.append(None if last else nnx.Conv(c, c, (3, 3), rngs=rngs, dtype=dtype))
-        self.blocks = nnx.List(blocks)
-        self.ups = nnx.List(ups)
+        self.blocks, self.ups, c = _levels(chans, cfg.blocks, 1, rngs=rngs, dtype=dtype)
         self.norm = nnx.GroupNorm(c, num_groups=_groups(c), rngs=rngs)
         self.out = nnx.Conv(c, 3, (3, 3), rngs=rngs, dtype=dtype)
 
