@@ -122,10 +122,13 @@ class ChunkSampler:
         return state
 
     def _open(self):
+        # grain calls this from several threads: publish the store only once its low-dim arrays
+        # are loaded, or a second thread sees ``_ds`` set and ``_lowdim`` still None (a CI race)
         if self._ds is None:
-            self._ds = open_dataset(self.path)
-            n = self._ds.num_frames
-            self._lowdim = {k: self._ds.array(k)[:n] for k in LOWDIM}
+            ds = open_dataset(self.path)
+            n = ds.num_frames
+            self._lowdim = {k: ds.array(k)[:n] for k in LOWDIM}
+            self._ds = ds
         return self._ds
 
     def rng(self, global_index: int) -> np.random.Generator:
