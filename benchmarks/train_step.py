@@ -49,15 +49,77 @@ def model_flops(model_cfg: dict, batch: dict, dtype: str) -> float:
     return float(cost.get("flops", float("nan"))) if cost else float("nan")
 
 
-def child(model_name: str, batch: int, steps: int, dtype: str) -> dict:
+def breakdown(model_cfg: dict, dtype: str) -> dict:
+    """Seconds of forward + backward of each part of the batch-1 step, timed alone: the VAE
+    encoder on the 4 history frames, the VAE encoder on the 4 future frames (forward only), the
+    VAE decoder on the frames of the two pixel losses, the fusion encoder and decoder, the
+    diffusion head."""
+    import jax
+    import jax.numpy as jnp
+    from flax import nnx
+
+    from exumi_jax.config import to_dataclass
+    from exumi_jax.training.config import PretrainConfig
+    from exumi_jax.training.pretrain import build_model
+
+    cfg = to_dataclass({"model": model_cfg, "trainer": {"compute_dtype": dtype}}, PretrainConfig)
+    model = build_model(cfg)
+    m = cfg.model
+    r, lat = m.resolution, m.resolution // (2 ** (len(m.vae.channel_mult) - 1))
+    rng = jax.random.key(0)
+    frames = jax.random.uniform(rng, (1, 4, r, r, 3))
+    n_dec = (m.recon_frames or 4) + (m.vae_recon_frames or 4)
+    z = jax.random.normal(rng, (1, n_dec, lat, lat, m.vae.latent_channels))
+    tok = model.tokens_per_frame
+    d, td = m.fusion.width, model.token_dim
+    hist = jax.random.normal(rng, (1, 4 * tok, td))
+    offs = jnp.array([[-9, -6, -3, 0]])
+    acts = jax.random.normal(rng, (1, cfg.pipeline.num_actions, 10))
+    rgb = jax.random.normal(rng, (1, d))
+    enc_out = jax.random.normal(rng, (1, 1 + 4 * tok + cfg.pipeline.num_actions, d))
+    cond = jax.random.normal(rng, (1, 4 * tok, d))
+    t = jnp.array([500])
+
+    def timed(fn, *args) -> float:
+        f = jax.jit(fn)
+        jax.block_until_ready(f(*args))
+        t0 = time.perf_counter()
+        jax.block_until_ready(f(*args))
+        return time.perf_counter() - t0
+
+    def grad_of(part, fn):
+        graphdef, params = nnx.split(part)
+
+        def loss(p, *args):
+            out = fn(nnx.merge(graphdef, p), *args)
+            return sum(jnp.mean(jnp.square(o)) for o in jax.tree.leaves(out))
+
+        return lambda *args: jax.grad(loss)(params, *args)
+
+    enc = model._encode_frames
+    return {
+        "vae_encode_history": timed(grad_of(model, lambda mm, x: mm._encode_frames(x)), frames),
+        "vae_encode_future_fwd": timed(lambda x: enc(x), frames),
+        "vae_decode": timed(grad_of(model, lambda mm, z: mm._decode_frames(z)), z),
+        "fusion_encoder": timed(
+            grad_of(model.fusion, lambda f, h: f.encode(h, offs, acts, rgb)), hist
+        ),
+        "fusion_decoder": timed(grad_of(model.fusion, lambda f, e: f.decode(e, offs + 3)), enc_out),
+        "diffusion_head": timed(grad_of(model.head, lambda h, x: h(x, t, cond)), hist),
+    }
+
+
+def child(model_name: str, batch: int, steps: int, dtype: str, mu_dtype: str) -> dict:
     import jax
     import jax.numpy as jnp
     import numpy as np
     import yaml
     from flax import nnx
 
+    import exumi_jax  # noqa: F401  (its XLA:CPU flags, before the first computation)
     from exumi_jax.config import to_dataclass
     from exumi_jax.training.config import PretrainConfig
+    from exumi_jax.training.memory import release_host_memory, rss_gb
     from exumi_jax.training.pretrain import build_model
     from exumi_jax.training.state import OptimConfig, init_state, make_optimizer
     from exumi_jax.training.step import ModelBinder, make_train_step
@@ -76,9 +138,10 @@ def child(model_name: str, batch: int, steps: int, dtype: str) -> dict:
     model = build_model(cfg)
     _, template, _ = nnx.split(model, nnx.Param, ...)
     n_params = sum(x.size for x in jax.tree.leaves(nnx.to_pure_dict(template)))
-    tx = make_optimizer(OptimConfig(), nnx.to_pure_dict(template))
+    tx = make_optimizer(OptimConfig(mu_dtype=mu_dtype), nnx.to_pure_dict(template))
     graphdef, rest, state = init_state(model, tx, 0)
     del model
+    rss = {"init": rss_gb()[0]}
     step = make_train_step(
         ModelBinder(graphdef, template, rest),
         tx,
@@ -90,10 +153,13 @@ def child(model_name: str, batch: int, steps: int, dtype: str) -> dict:
     compiled = step.lower(state, b).compile()
     compile_s = time.perf_counter() - t0
     temp_gb = compiled.memory_analysis().temp_size_in_bytes / 1e9
+    rss["compiled"] = rss_gb()[0]
+    release_host_memory()  # as the training loop does after its first step
+    rss["trimmed"] = rss_gb()[0]
     times = []
     for _ in range(steps):
         t0 = time.perf_counter()
-        state, metrics = step(state, b)
+        state, metrics = compiled(state, b)
         jax.block_until_ready(metrics["loss"])
         times.append(time.perf_counter() - t0)
     # matmul ceiling of this machine in the same process
@@ -106,13 +172,16 @@ def child(model_name: str, batch: int, steps: int, dtype: str) -> dict:
         mm(x).block_until_ready()
     ceiling = 5 * 2 * n**3 / (time.perf_counter() - t0)
     peak_rss_gb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6  # before FLOP count
-    del state
+    rss["steps"] = rss_gb()[0]
+    del state, compiled
     flops = model_flops(model_cfg, b, dtype)
     med = statistics.median(times[1:] if len(times) > 1 else times)
     return {
         "model": model_name,
         "batch": batch,
         "dtype": dtype,
+        "mu_dtype": mu_dtype,
+        "rss_stages_gb": rss,
         "params_M": n_params / 1e6,
         "compile_s": compile_s,
         "median_step_s": med,
@@ -123,6 +192,7 @@ def child(model_name: str, batch: int, steps: int, dtype: str) -> dict:
         "achieved_gflops": flops / med / 1e9,
         "matmul_ceiling_gflops": ceiling / 1e9,
         "device": str(jax.devices()[0].platform),
+        "xla_flags": os.environ.get("XLA_FLAGS", ""),
     }
 
 
@@ -157,11 +227,20 @@ def main() -> None:
     ap.add_argument("--batch", type=int, nargs="+", default=[1, 8])
     ap.add_argument("--steps", type=int, default=3)
     ap.add_argument("--dtype", default="float32", choices=["float32", "bfloat16"])
+    ap.add_argument("--mu-dtype", default="float32", choices=["float32", "bfloat16"])
     ap.add_argument("--loader", action="store_true")
+    ap.add_argument("--breakdown", action="store_true", help="time each part of the step alone")
     ap.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.child:
-        print("RESULT " + json.dumps(child(args.model, args.batch[0], args.steps, args.dtype)))
+        if args.breakdown:
+            import yaml
+
+            cfg = yaml.safe_load((ROOT / "configs" / "model" / f"{args.model}.yaml").read_text())
+            print("RESULT " + json.dumps(breakdown(cfg, args.dtype)))
+            return
+        res = child(args.model, args.batch[0], args.steps, args.dtype, args.mu_dtype)
+        print("RESULT " + json.dumps(res))
         return
     results = []
     for b in args.batch:
@@ -177,6 +256,8 @@ def main() -> None:
             str(args.steps),
             "--dtype",
             args.dtype,
+            "--mu-dtype",
+            args.mu_dtype,
         ]
         out = subprocess.run(
             cmd, capture_output=True, text=True, env=dict(os.environ, PYTHONPATH=str(ROOT))
@@ -195,6 +276,11 @@ def main() -> None:
             f"{r['achieved_gflops']:.1f} GFLOP/s = {r['achieved_gflops'] / r['matmul_ceiling_gflops']:.0%} "
             f"of the {r['matmul_ceiling_gflops']:.1f} GFLOP/s matmul ceiling (compile {r['compile_s']:.0f} s)"
         )
+        st = r["rss_stages_gb"]
+        print(
+            f"  RSS: after init {st['init']:.2f} GB, compiled {st['compiled']:.2f}, "
+            f"trimmed {st['trimmed']:.2f}, after the steps {st['steps']:.2f}; Adam mu {r['mu_dtype']}"
+        )
     if args.model == "paper":
         for r in results:
             if r["batch"] == 1:
@@ -202,6 +288,23 @@ def main() -> None:
                     f"vs reference PyTorch (168 s, 21.4 GB per batch-1 fp32 step): "
                     f"{168 / r['median_step_s']:.1f}x faster, {21.4 / max(r['peak_rss_gb'], 1e-9):.1f}x less memory"
                 )
+    if args.breakdown:
+        cmd = [sys.executable, __file__, "--child", "--breakdown", "--model", args.model]
+        out = subprocess.run(
+            cmd + ["--dtype", args.dtype],
+            capture_output=True,
+            text=True,
+            env=dict(os.environ, PYTHONPATH=str(ROOT)),
+        )
+        line = [x for x in out.stdout.splitlines() if x.startswith("RESULT ")]
+        if not line:
+            print(f"breakdown failed:\n{out.stderr[-2000:]}")
+        else:
+            parts = json.loads(line[0][7:])
+            total = sum(parts.values())
+            print(f"parts of the batch-1 step timed alone (sum {total:.1f} s):")
+            for k, v in sorted(parts.items(), key=lambda kv: -kv[1]):
+                print(f"  {k:24s} {v:6.2f} s  {v / total:4.0%}")
     if args.loader:
         for r in results:
             rate = loader_rate(args.model, r["batch"])

@@ -3,7 +3,14 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
-from exumi_jax.models.layers import AdaLNBlock, BlockStack, TransformerBlock, scan_frames
+from exumi_jax.models.layers import (
+    AdaLNBlock,
+    BlockStack,
+    TransformerBlock,
+    heads_first_attention,
+    scan_frames,
+)
+from exumi_jax.models.vae import ResBlock
 
 
 def _unstacked(stack: BlockStack, i: int) -> nnx.Module:
@@ -59,3 +66,42 @@ def test_scan_frames_equals_the_batched_call_with_gradients():
         for r in (False, True)
     ]
     np.testing.assert_allclose(grad[0], grad[1], rtol=1e-4, atol=1e-5)
+
+
+def test_checkpoints_hold_less_memory_under_the_project_xla_flags():
+    # guards exumi_jax.xla_flags: under XLA:CPU's default scheduler these checkpoints saved
+    # nothing (ratio 0.97 with EXUMI_XLA_DEFAULTS=0); the VAE's per-frame remat relies on it
+    graphdef, params = nnx.split(nnx.List([ResBlock(16, 16, rngs=nnx.Rngs(i)) for i in range(4)]))
+    x = jnp.ones((2, 29, 31, 16))
+
+    def temp_bytes(remat):
+        def loss(p, x):
+            for blk in nnx.merge(graphdef, p):
+                x = jax.checkpoint(blk)(x) if remat else blk(x)
+            return jnp.mean(x**2)
+
+        compiled = jax.jit(jax.grad(loss)).lower(params, x).compile()
+        return compiled.memory_analysis().temp_size_in_bytes
+
+    assert temp_bytes(True) < 0.8 * temp_bytes(False)
+
+
+def test_heads_first_attention_equals_flax_attention_with_gradients():
+    keys = jax.random.split(jax.random.key(4), 4)
+    q = jax.random.normal(keys[0], (2, 7, 3, 5))
+    k = jax.random.normal(keys[1], (2, 11, 3, 5))
+    v = jax.random.normal(keys[2], (2, 11, 3, 5))
+    mask = jax.random.uniform(keys[3], (2, 1, 7, 11)) > 0.3
+    for m in (None, mask):
+        np.testing.assert_allclose(
+            heads_first_attention(q, k, v, mask=m),
+            nnx.dot_product_attention(q, k, v, mask=m),
+            rtol=1e-5,
+            atol=1e-6,
+        )
+    grads = [
+        jax.grad(lambda q, k, v, f=f: jnp.sum(jnp.sin(f(q, k, v))), argnums=(0, 1, 2))(q, k, v)
+        for f in (heads_first_attention, nnx.dot_product_attention)
+    ]
+    for a, b in zip(*grads, strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)

@@ -215,3 +215,30 @@ def test_vae_weights_load_from_a_local_file(data, tmp_path):
     cfg.model.vae_weights = str(tmp_path / "missing.npz")
     with pytest.raises(FileNotFoundError, match="never downloaded"):
         build_model(cfg)
+
+
+def test_adam_first_moment_in_bfloat16_and_host_memory_helpers():
+    import jax.numpy as jnp
+    import optax
+
+    from exumi_jax.training.memory import release_host_memory, rss_gb
+    from exumi_jax.training.state import OptimConfig, make_optimizer
+
+    params = {"w": jnp.ones((3, 5)), "vae": {"k": jnp.ones((2,))}}
+    tx = make_optimizer(OptimConfig(mu_dtype="bfloat16", warmup_steps=1), params)
+    state = tx.init(params)
+    nodes = jax.tree.leaves(state, is_leaf=lambda s: hasattr(s, "mu"))
+    mus = [s.mu for s in nodes if hasattr(s, "mu")]
+    assert mus and all(x.dtype == jnp.bfloat16 for m in mus for x in jax.tree.leaves(m))
+    grads = jax.tree.map(jnp.ones_like, params)
+    for _ in range(2):
+        updates, state = tx.update(grads, state, params)
+        params = optax.apply_updates(params, updates)
+    assert float(params["w"][0, 0]) < 1.0  # it still trains
+    with pytest.raises(ValueError, match="mu_dtype"):
+        OptimConfig(mu_dtype="float16")
+    with pytest.raises(ValueError, match="adam_mu_dtype"):
+        to_dataclass({"trainer": {"adam_mu_dtype": "fp8"}}, PretrainConfig)
+    assert isinstance(release_host_memory(), bool)
+    now, peak = rss_gb()
+    assert 0 < now <= peak

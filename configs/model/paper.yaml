@@ -3,13 +3,13 @@
 name: paper
 resolution: 224
 rgb_resolution: 224
-vae: {base_channels: 128, channel_mult: [1, 1, 2, 2, 4], latent_channels: 16, blocks: 1, remat: false}
+vae: {base_channels: 128, channel_mult: [1, 1, 2, 2, 4], latent_channels: 16, blocks: 1, remat: true}
 fusion: {width: 768, depth: 12, decoder_depth: 12, heads: 12, patch_size: 1, max_mask_ratio: 0.5, max_offset: 64, remat: true}
 diffusion: {width: 1024, depth: 6, train_steps: 1000, sample_steps: 100}
 rgb_width: 64
-# memory on CPU: fusion.remat recomputes each transformer layer inside a rolled lax.scan (10.3 ->
-# 3.4 GB of XLA temporaries at batch 1); vae.remat stays off, as XLA:CPU neither saves memory
-# with per-frame checkpoints nor runs conv weight gradients fast inside a loop (see layers.py)
+# memory: fusion.remat recomputes each transformer layer inside a rolled lax.scan, vae.remat each
+# tactile frame's VAE pass (one frame's activations at a time in the backward pass); on CPU the
+# latter relies on the memory-minimising scheduler set by exumi_jax/xla_flags.py
 # per step: the pixel loss on 1 random future frame and the VAE's own loss on 1 history frame
 # (every frame is covered over steps); the full-resolution VAE decoder dominates the step
 recon_frames: 1

@@ -12,6 +12,7 @@ grad_clip: 1.0
 ema_decay: 0.995
 train_vae: true
 compute_dtype: float32
+adam_mu_dtype: float32  # bfloat16: Adam's first moment in bf16, 2 bytes/parameter less
 num_workers: 0
 eval_batches: 2
 eval_sample_steps: 10

@@ -14,6 +14,7 @@ from flax import nnx
 __all__ = [
     "BlockStack",
     "scan_frames",
+    "heads_first_attention",
     "Mlp",
     "TransformerBlock",
     "AdaLNBlock",
@@ -27,11 +28,8 @@ class BlockStack(nnx.Module):
     ``jax.lax.scan``: ``x = block_i(x, *args)``.
 
     With ``remat`` each block's activations are recomputed in the backward pass, keeping only
-    the ``(B, L, D)`` carry per block. The rolled scan is what makes that save memory on
-    XLA:CPU: an unrolled chain of checkpointed blocks is scheduled there so that the recomputed
-    activations live as long as stored ones would (measured: the same temp memory with and
-    without remat), while a scanned body is recomputed inside its own iteration (paper size:
-    10.3 -> 3.4 GB of temporaries). Without ``remat`` the scan is unrolled.
+    the ``(B, L, D)`` carry per block, inside a rolled scan (paper size: 10.3 -> 3.4 GB of
+    temporaries). Without ``remat`` the scan is unrolled (~10 % faster on CPU).
     """
 
     def __init__(self, make: Callable[[nnx.Rngs], nnx.Module], depth: int, *, rngs: nnx.Rngs,
@@ -64,11 +62,13 @@ def scan_frames(fn: Callable[[jax.Array], Any], frames: jax.Array, remat: bool) 
     """``fn`` over ``frames (B, T, ...)`` -> outputs with a ``(B, T, ...)`` layout.
 
     Without ``remat``: one call on the ``(B * T, ...)`` batch (largest convolutions). With
-    ``remat``: one checkpointed call per frame, so an accelerator's scheduler can hold one
-    frame's activations at a time in the backward pass. Not a ``lax.scan``: on XLA:CPU a
-    convolution's weight gradient inside a loop body is ~100x slower (measured: 274 s instead
-    of 3.6 s for the paper VAE encoder on 2 frames), and the CPU scheduler does not reduce
-    memory for unrolled checkpoints either, so ``model=paper`` keeps ``vae.remat`` off on CPU.
+    ``remat``: one checkpointed call per frame, so that the backward pass holds one frame's
+    activations at a time (paper VAE: 3.2 -> 2.7 GB of step temporaries, +8 % step time).
+    That needs a memory-minimising scheduler: XLA:CPU's default concurrency-optimised one keeps
+    the recomputed activations alive as long as stored ones would (same memory with and without
+    checkpoints), which :mod:`exumi_jax.xla_flags` switches off. Not a ``lax.scan``: on XLA:CPU
+    a convolution's weight gradient inside a loop body is ~100x slower (measured: 274 s instead
+    of 3.6 s for the paper VAE encoder on 2 frames).
     """
     b, t = frames.shape[:2]
     if not remat:
@@ -104,6 +104,38 @@ class Mlp(nnx.Module):
         return self.fc2(jax.nn.gelu(self.fc1(x)))
 
 
+def heads_first_attention(
+    query: jax.Array,
+    key: jax.Array,
+    value: jax.Array,
+    mask: jax.Array | None = None,
+    *,
+    dropout_rate: float = 0.0,
+    deterministic: bool = True,
+    dtype=None,
+    is_causal: bool = False,
+    **_: Any,
+) -> jax.Array:
+    """Softmax attention ``(B, L, H, Dh) -> (B, L, H, Dh)``, an ``attention_fn`` for
+    ``nnx.MultiHeadAttention`` (same result as flax's ``dot_product_attention``).
+
+    The heads are moved in front before the two matmuls, so that XLA:CPU sees plain batched
+    GEMMs over ``(L, Dh)`` rows: 1.7x faster forward + backward than the ``bqhd,bkhd->bhqk``
+    einsum at the paper's 1,591 decoder tokens (``benchmarks/xla_cpu_kernels.py``).
+    """
+    if dropout_rate > 0.0 and not deterministic:
+        raise NotImplementedError("attention dropout is not used by these models")
+    if is_causal:
+        raise NotImplementedError("causal attention is not used by these models")
+    q, k, v = (jnp.swapaxes(x, 1, 2) for x in (query, key, value))  # (B, H, L, Dh)
+    logits = (q / jnp.sqrt(q.shape[-1]).astype(q.dtype)) @ jnp.swapaxes(k, -1, -2)
+    if mask is not None:
+        logits = jnp.where(mask, logits, jnp.finfo(logits.dtype).min)
+    weights = jax.nn.softmax(logits.astype(jnp.float32), axis=-1).astype(v.dtype)
+    out = weights @ v
+    return jnp.swapaxes(out, 1, 2).astype(dtype or out.dtype)
+
+
 class TransformerBlock(nnx.Module):
     """Pre-norm self-attention + MLP block on ``(B, L, D)`` tokens."""
 
@@ -112,7 +144,12 @@ class TransformerBlock(nnx.Module):
     ):
         self.norm1 = nnx.LayerNorm(width, rngs=rngs, dtype=dtype)
         self.attn = nnx.MultiHeadAttention(
-            num_heads=heads, in_features=width, decode=False, rngs=rngs, dtype=dtype
+            num_heads=heads,
+            in_features=width,
+            decode=False,
+            rngs=rngs,
+            dtype=dtype,
+            attention_fn=heads_first_attention,
         )
         self.norm2 = nnx.LayerNorm(width, rngs=rngs, dtype=dtype)
         self.mlp = Mlp(width, int(width * mlp_ratio), width, rngs=rngs, dtype=dtype)

@@ -21,7 +21,7 @@ __all__ = ["VAEConfig", "VAE", "kl_divergence"]
 class VAEConfig:
     """Attributes: base_channels; channel_mult per level (levels - 1 downsamplings);
     latent_channels; blocks per level; remat: recompute activations in the backward pass, one
-    frame at a time (see ``layers.scan_frames``; no memory gain on XLA:CPU)."""
+    frame at a time (see ``layers.scan_frames``)."""
 
     base_channels: int = 32
     channel_mult: list[int] = field(default_factory=lambda: [1, 2, 2])

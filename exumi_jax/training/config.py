@@ -57,6 +57,7 @@ class TrainerConfig:
     ema_decay: float = 0.995
     train_vae: bool = True
     compute_dtype: str = "float32"
+    adam_mu_dtype: str = "float32"  # "bfloat16": Adam's first moment in bf16 (-2 bytes/param)
     num_workers: int = 0
     num_devices: int = 0  # 0 = all local devices
     eval_batches: int = 2
@@ -71,12 +72,17 @@ class TrainerConfig:
             weight_decay=self.weight_decay,
             grad_clip=self.grad_clip,
             train_vae=self.train_vae,
+            mu_dtype=self.adam_mu_dtype,
         )
 
     def __post_init__(self) -> None:
         if self.compute_dtype not in ("float32", "bfloat16"):
             raise ValueError(
                 f"compute_dtype must be float32 or bfloat16, got {self.compute_dtype!r}"
+            )
+        if self.adam_mu_dtype not in ("float32", "bfloat16"):
+            raise ValueError(
+                f"adam_mu_dtype must be float32 or bfloat16, got {self.adam_mu_dtype!r}"
             )
         if self.max_steps < 0 or self.batch_size < 1:
             raise ValueError("max_steps must be >= 0 and batch_size >= 1")

@@ -28,6 +28,7 @@ from exumi_jax.models.tpp import TPP
 from exumi_jax.training.checkpoint import Checkpointer
 from exumi_jax.training.config import PretrainConfig, tpp_config
 from exumi_jax.training.logger import MetricsLogger, save_panel
+from exumi_jax.training.memory import release_host_memory
 from exumi_jax.training.state import init_state, lr_schedule, make_optimizer
 from exumi_jax.training.step import (
     ModelBinder,
@@ -168,6 +169,7 @@ def run(cfg: PretrainConfig, progress: bool = True, stop_at: int | None = None) 
     step = int(state["step"])
     bar = tqdm(total=tr.max_steps, initial=step, desc="pretrain", unit="step", disable=not progress)
     wait, t_log, n_log = 0.0, time.perf_counter(), 0
+    trimmed = False
     try:
         end = tr.max_steps if stop_at is None else min(stop_at, tr.max_steps)
         while step < end:
@@ -175,6 +177,8 @@ def run(cfg: PretrainConfig, progress: bool = True, stop_at: int | None = None) 
             host = next(data_it)
             wait += time.perf_counter() - t0
             state, metrics = train_step(state, shard_batch(host, mesh))
+            if not trimmed:  # that call compiled the step: give the compiler's heap back
+                trimmed = release_host_memory() or True
             step += 1
             n_log += 1
             bar.update(1)

@@ -37,6 +37,11 @@ class OptimConfig:
     weight_decay: float = 0.05
     grad_clip: float = 1.0
     train_vae: bool = True
+    mu_dtype: str = "float32"  # Adam's first moment; "bfloat16" saves 2 bytes per parameter
+
+    def __post_init__(self) -> None:
+        if self.mu_dtype not in ("float32", "bfloat16"):
+            raise ValueError(f"mu_dtype must be float32 or bfloat16, got {self.mu_dtype!r}")
 
 
 def param_labels(params: Any) -> Any:
@@ -65,7 +70,11 @@ def make_optimizer(cfg: OptimConfig, params: Any) -> optax.GradientTransformatio
     schedule = lr_schedule(cfg)
     adamw = optax.chain(
         optax.clip_by_global_norm(cfg.grad_clip),
-        optax.adamw(schedule, weight_decay=cfg.weight_decay),
+        optax.adamw(
+            schedule,
+            weight_decay=cfg.weight_decay,
+            mu_dtype=jnp.bfloat16 if cfg.mu_dtype == "bfloat16" else None,
+        ),
     )
     if cfg.train_vae:
         return adamw

@@ -1,0 +1,49 @@
+"""XLA:CPU defaults for training on a workstation CPU, added to ``XLA_FLAGS`` on import.
+
+Measured on the 2-core reference machine at ``model=paper`` (``benchmarks/train_step.py``):
+
+- ``xla_cpu_enable_concurrency_optimized_scheduler=false``: XLA:CPU's default scheduler orders
+  operations for concurrency, which keeps rematerialised activations alive as long as stored
+  ones, so ``jax.checkpoint`` saved no memory at all; the memory-minimising scheduler lets the
+  per-frame VAE checkpoints work (3.2 -> 2.7 GB of temporaries).
+- ``xla_cpu_experimental_ynn_fusion_type=`` (empty: no YNNPACK fusions): YNNPACK runs a 3 x 3
+  convolution's weight gradient at ~40 GFLOP/s, Eigen at ~100 (forward and input gradient are
+  equal), so a VAE ResBlock's forward + backward is 1.6x faster without it.
+
+Flags already in ``XLA_FLAGS`` win, and nothing is added when ``EXUMI_XLA_DEFAULTS=0`` or for a
+jaxlib other than the pinned minor version (unknown XLA flags abort the process). XLA reads the
+variable when the first backend starts, so this must run before the first computation, which
+importing ``exumi_jax`` does.
+"""
+
+from __future__ import annotations
+
+import os
+from importlib import metadata
+
+__all__ = ["CPU_DEFAULTS", "apply_cpu_defaults"]
+
+CPU_DEFAULTS = {
+    "xla_cpu_enable_concurrency_optimized_scheduler": "false",
+    "xla_cpu_experimental_ynn_fusion_type": "",
+}
+_JAXLIB_MINOR = "0.10."
+
+
+def apply_cpu_defaults(environ: dict | None = None) -> list[str]:
+    """Add the missing :data:`CPU_DEFAULTS` to ``XLA_FLAGS``; returns the flags it added."""
+    env = os.environ if environ is None else environ
+    if env.get("EXUMI_XLA_DEFAULTS", "1") == "0":
+        return []
+    try:
+        if not metadata.version("jaxlib").startswith(_JAXLIB_MINOR):
+            return []
+    except metadata.PackageNotFoundError:
+        return []
+    current = env.get("XLA_FLAGS", "")
+    added = [
+        f"--{name}={value}" for name, value in CPU_DEFAULTS.items() if f"--{name}=" not in current
+    ]
+    if added:
+        env["XLA_FLAGS"] = " ".join([current, *added]).strip()
+    return added
