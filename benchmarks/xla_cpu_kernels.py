@@ -98,9 +98,9 @@ def main() -> None:
             sys.exit(f"{label} run failed:\n{res.stderr[-2000:]}")
         rows[label] = json.loads(line[0][7:])
     keys = [k for k in rows["XLA defaults"] if k != "xla_flags"]
-    print(f"{'':34s}" + "".join(f"{label:>18s}" for label in rows))
+    print(f"{'':38s}" + "".join(f"{label:>18s}" for label in rows))
     for k in keys:
-        print(f"{k:34s}" + "".join(f"{rows[label][k]:18.1f}" for label in rows))
+        print(f"{k:38s}" + "".join(f"{rows[label][k]:18.1f}" for label in rows))
     print("flags:", rows["exumi_jax flags"]["xla_flags"])
 
 

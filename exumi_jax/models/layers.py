@@ -120,8 +120,10 @@ def heads_first_attention(
     ``nnx.MultiHeadAttention`` (same result as flax's ``dot_product_attention``).
 
     The heads are moved in front before the two matmuls, so that XLA:CPU sees plain batched
-    GEMMs over ``(L, Dh)`` rows: 1.7x faster forward + backward than the ``bqhd,bkhd->bhqk``
-    einsum at the paper's 1,591 decoder tokens (``benchmarks/xla_cpu_kernels.py``).
+    GEMMs over ``(L, Dh)`` rows: under the project's XLA flags 1.7x faster forward + backward
+    than flax's ``bqhd,bkhd->bhqk`` einsum at the paper's 1,591 decoder tokens
+    (``benchmarks/xla_cpu_kernels.py``). Taking the queries in chunks was also measured: faster
+    alone (326 vs 381 ms), no different inside the model's checkpointed layer scan.
     """
     if dropout_rate > 0.0 and not deterministic:
         raise NotImplementedError("attention dropout is not used by these models")
