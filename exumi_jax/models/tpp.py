@@ -36,24 +36,20 @@ from exumi_jax.models.fusion import FusionConfig, FusionTransformer
 from exumi_jax.models.layers import scan_frames
 from exumi_jax.models.vae import VAE, VAEConfig, kl_divergence
 
-__all__ = ["TPPConfig", "TPP", "RGBEncoder"]
+__all__ = ["TPPArchitecture", "TPPConfig", "TPP", "RGBEncoder"]
 
 
 @dataclass
-class TPPConfig:
-    """Model shapes, ablation switches and loss weights."""
+class TPPArchitecture:
+    """Shapes and loss weights: what ``configs/model/*.yaml`` sets (its Hydra schema,
+    ``training.config.ModelConfig``, adds only a name and a VAE weights file)."""
 
     resolution: int = 64
     rgb_resolution: int = 64
-    num_actions: int = 22
     vae: VAEConfig = field(default_factory=VAEConfig)
     fusion: FusionConfig = field(default_factory=FusionConfig)
     diffusion: DiffusionConfig = field(default_factory=DiffusionConfig)
     rgb_width: int = 32
-    use_history: bool = True
-    use_action: bool = True
-    use_rgb: bool = True
-    train_vae: bool = True
     diffusion_weight: float = 1.0
     recon_weight: float = 1.0
     vae_recon_weight: float = 1.0
@@ -68,6 +64,18 @@ class TPPConfig:
             raise ValueError(
                 f"resolution {self.resolution} must be divisible by VAE downsample x patch = {f}"
             )
+
+
+@dataclass
+class TPPConfig(TPPArchitecture):
+    """The architecture plus the action count, the ablation switches and whether the VAE
+    trains."""
+
+    num_actions: int = 22
+    use_history: bool = True
+    use_action: bool = True
+    use_rgb: bool = True
+    train_vae: bool = True
 
 
 class RGBEncoder(nnx.Module):

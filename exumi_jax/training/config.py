@@ -2,35 +2,22 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 
 from exumi_jax.data.default_dataset import DataConfig
 from exumi_jax.data.pipeline import PipelineConfig
-from exumi_jax.models.diffusion import DiffusionConfig
-from exumi_jax.models.fusion import FusionConfig
-from exumi_jax.models.tpp import TPPConfig
-from exumi_jax.models.vae import VAEConfig
+from exumi_jax.models.tpp import TPPArchitecture, TPPConfig
 from exumi_jax.training.state import OptimConfig
 
 __all__ = ["ModelConfig", "AblationConfig", "TrainerConfig", "PretrainConfig", "tpp_config"]
 
 
 @dataclass
-class ModelConfig:
+class ModelConfig(TPPArchitecture):
+    """``configs/model/*.yaml``: the TPP architecture (shapes, loss weights), a name, and an
+    optional local VAE weights file."""
+
     name: str = "small"
-    resolution: int = 64
-    rgb_resolution: int = 64
-    vae: VAEConfig = field(default_factory=VAEConfig)
-    fusion: FusionConfig = field(default_factory=FusionConfig)
-    diffusion: DiffusionConfig = field(default_factory=DiffusionConfig)
-    rgb_width: int = 32
-    diffusion_weight: float = 1.0
-    recon_weight: float = 1.0
-    vae_recon_weight: float = 1.0
-    kl_weight: float = 1e-4
-    x0_clip: float = 6.0
-    vae_recon_frames: int = 2
-    recon_frames: int = 0
     vae_weights: str = ""  # a local .npz of VAE parameters to start from (nothing is downloaded)
 
 
@@ -105,22 +92,10 @@ class PretrainConfig:
 def tpp_config(cfg: PretrainConfig) -> TPPConfig:
     m, a = cfg.model, cfg.ablation
     return TPPConfig(
-        resolution=m.resolution,
-        rgb_resolution=m.rgb_resolution,
+        **{f.name: getattr(m, f.name) for f in fields(TPPArchitecture)},
         num_actions=cfg.pipeline.num_actions,
-        vae=m.vae,
-        fusion=m.fusion,
-        diffusion=m.diffusion,
-        rgb_width=m.rgb_width,
         use_history=a.use_history,
         use_action=a.use_action,
         use_rgb=a.use_rgb,
         train_vae=cfg.trainer.train_vae,
-        diffusion_weight=m.diffusion_weight,
-        recon_weight=m.recon_weight,
-        vae_recon_weight=m.vae_recon_weight,
-        kl_weight=m.kl_weight,
-        x0_clip=m.x0_clip,
-        vae_recon_frames=m.vae_recon_frames,
-        recon_frames=m.recon_frames,
     )
