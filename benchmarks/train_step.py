@@ -141,6 +141,7 @@ def child(model_name: str, batch: int, steps: int, dtype: str, mu_dtype: str) ->
     tx = make_optimizer(OptimConfig(mu_dtype=mu_dtype), nnx.to_pure_dict(template))
     graphdef, rest, state = init_state(model, tx, 0)
     del model
+    release_host_memory(clear_jax_caches=True)  # as the training loop does after init
     rss = {"init": rss_gb()[0]}
     step = make_train_step(
         ModelBinder(graphdef, template, rest),

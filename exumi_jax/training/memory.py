@@ -16,8 +16,16 @@ import gc
 __all__ = ["release_host_memory", "rss_gb"]
 
 
-def release_host_memory() -> bool:
-    """Collect Python garbage and trim the C heap; True when ``malloc_trim`` ran."""
+def release_host_memory(clear_jax_caches: bool = False) -> bool:
+    """Collect Python garbage and trim the C heap; True when ``malloc_trim`` ran.
+
+    ``clear_jax_caches`` also drops every compiled JAX program: right after an eager model
+    init that is the hundreds of small per-shape initialiser programs (paper size: 0.3 GB),
+    but it would also drop a compiled train step, so use it before compiling one."""
+    if clear_jax_caches:
+        import jax
+
+        jax.clear_caches()
     gc.collect()
     name = ctypes.util.find_library("c")
     try:

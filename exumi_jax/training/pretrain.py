@@ -141,6 +141,8 @@ def run(cfg: PretrainConfig, progress: bool = True, stop_at: int | None = None) 
     optim = tr.optim()
     tx = make_optimizer(optim, nnx.to_pure_dict(template))
     graphdef, rest, state = init_state(model, tx, tr.seed)
+    del model
+    release_host_memory(clear_jax_caches=True)  # the eager initialisers' programs (see memory.py)
     bind = ModelBinder(graphdef, template, rest)
     dtype = jnp.bfloat16 if tr.compute_dtype == "bfloat16" else jnp.float32
     train_step = make_train_step(bind, tx, tr.ema_decay, dtype)
