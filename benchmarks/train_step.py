@@ -13,7 +13,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import resource
 import statistics
 import subprocess
 import sys
@@ -23,6 +22,22 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 
+def _model_cfg(name: str) -> dict:
+    import yaml
+
+    return yaml.safe_load((ROOT / "configs" / "model" / f"{name}.yaml").read_text())
+
+
+def _build(model_cfg: dict, dtype: str):
+    """``(PretrainConfig, TPP)`` for a model config dict."""
+    from exumi_jax.config import to_dataclass
+    from exumi_jax.training.config import PretrainConfig
+    from exumi_jax.training.pretrain import build_model
+
+    cfg = to_dataclass({"model": model_cfg, "trainer": {"compute_dtype": dtype}}, PretrainConfig)
+    return cfg, build_model(cfg)
+
+
 def model_flops(model_cfg: dict, batch: dict, dtype: str) -> float:
     """FLOPs of one loss + gradient, without rematerialisation, counted by XLA on an unrolled
     copy of the model: XLA's cost analysis counts a loop body once, and the step runs its
@@ -30,15 +45,10 @@ def model_flops(model_cfg: dict, batch: dict, dtype: str) -> float:
     import jax
     from flax import nnx
 
-    from exumi_jax.config import to_dataclass
-    from exumi_jax.training.config import PretrainConfig
-    from exumi_jax.training.pretrain import build_model
-
     plain = {**model_cfg}
     for part in ("vae", "fusion", "diffusion"):
         plain[part] = {**plain.get(part, {}), "remat": False}
-    cfg = to_dataclass({"model": plain, "trainer": {"compute_dtype": dtype}}, PretrainConfig)
-    model = build_model(cfg)
+    _, model = _build(plain, dtype)
     graphdef, params, rest = nnx.split(model, nnx.Param, ...)
 
     def grad(p, b, key):
@@ -58,14 +68,9 @@ def breakdown(model_cfg: dict, dtype: str) -> dict:
     import jax.numpy as jnp
     from flax import nnx
 
-    from exumi_jax.config import to_dataclass
-    from exumi_jax.training.config import PretrainConfig
-    from exumi_jax.training.pretrain import build_model
-
-    cfg = to_dataclass({"model": model_cfg, "trainer": {"compute_dtype": dtype}}, PretrainConfig)
-    model = build_model(cfg)
+    cfg, model = _build(model_cfg, dtype)
     m = cfg.model
-    r, lat = m.resolution, m.resolution // (2 ** (len(m.vae.channel_mult) - 1))
+    r, lat = m.resolution, m.resolution // m.vae.downsample
     rng = jax.random.key(0)
     frames = jax.random.uniform(rng, (1, 4, r, r, 3))
     n_dec = (m.recon_frames or 4) + (m.vae_recon_frames or 4)
@@ -96,10 +101,9 @@ def breakdown(model_cfg: dict, dtype: str) -> dict:
 
         return lambda *args: jax.grad(loss)(params, *args)
 
-    enc = model._encode_frames
     return {
         "vae_encode_history": timed(grad_of(model, lambda mm, x: mm._encode_frames(x)), frames),
-        "vae_encode_future_fwd": timed(lambda x: enc(x), frames),
+        "vae_encode_future_fwd": timed(model._encode_frames, frames),
         "vae_decode": timed(grad_of(model, lambda mm, z: mm._decode_frames(z)), z),
         "fusion_encoder": timed(
             grad_of(model.fusion, lambda f, h: f.encode(h, offs, acts, rgb)), hist
@@ -113,19 +117,15 @@ def child(model_name: str, batch: int, steps: int, dtype: str, mu_dtype: str) ->
     import jax
     import jax.numpy as jnp
     import numpy as np
-    import yaml
     from flax import nnx
 
     import exumi_jax  # noqa: F401  (its XLA:CPU flags, before the first computation)
-    from exumi_jax.config import to_dataclass
-    from exumi_jax.training.config import PretrainConfig
     from exumi_jax.training.memory import release_host_memory, rss_gb
-    from exumi_jax.training.pretrain import build_model
     from exumi_jax.training.state import OptimConfig, init_state, make_optimizer
     from exumi_jax.training.step import ModelBinder, make_train_step
 
-    model_cfg = yaml.safe_load((ROOT / "configs" / "model" / f"{model_name}.yaml").read_text())
-    cfg = to_dataclass({"model": model_cfg, "trainer": {"compute_dtype": dtype}}, PretrainConfig)
+    model_cfg = _model_cfg(model_name)
+    cfg, model = _build(model_cfg, dtype)
     r, rr, a = cfg.model.resolution, cfg.model.rgb_resolution, cfg.pipeline.num_actions
     rng = np.random.default_rng(0)
     batch_np = {
@@ -135,7 +135,6 @@ def child(model_name: str, batch: int, steps: int, dtype: str, mu_dtype: str) ->
         "rgb": rng.random((batch, rr, rr, 3), dtype=np.float32),
         "frame_indices": np.tile(np.array([0, 3, 6, 9, 12, 15, 18, 21], np.int32), (batch, 1)),
     }
-    model = build_model(cfg)
     _, template, _ = nnx.split(model, nnx.Param, ...)
     n_params = sum(x.size for x in jax.tree.leaves(nnx.to_pure_dict(template)))
     tx = make_optimizer(OptimConfig(mu_dtype=mu_dtype), nnx.to_pure_dict(template))
@@ -172,8 +171,7 @@ def child(model_name: str, batch: int, steps: int, dtype: str, mu_dtype: str) ->
     for _ in range(5):
         mm(x).block_until_ready()
     ceiling = 5 * 2 * n**3 / (time.perf_counter() - t0)
-    peak_rss_gb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6  # before FLOP count
-    rss["steps"] = rss_gb()[0]
+    rss["steps"], peak_rss_gb = rss_gb()  # before the FLOP count
     del state, compiled
     flops = model_flops(model_cfg, b, dtype)
     med = statistics.median(times[1:] if len(times) > 1 else times)
@@ -200,14 +198,10 @@ def child(model_name: str, batch: int, steps: int, dtype: str, mu_dtype: str) ->
 def loader_rate(model_name: str, batch: int) -> float:
     import tempfile
 
-    import yaml
-
     from exumi_jax.data.pipeline import make_loader
     from exumi_jax.data.synthetic import SyntheticConfig, generate_dataset
 
-    res = yaml.safe_load((ROOT / "configs" / "model" / f"{model_name}.yaml").read_text())[
-        "resolution"
-    ]
+    res = _model_cfg(model_name)["resolution"]
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "d.zarr"
         generate_dataset(
@@ -220,6 +214,22 @@ def loader_rate(model_name: str, batch: int) -> float:
             next(it)
             n += 1
         return n * batch / (time.perf_counter() - t0)
+
+
+def _run_child(label: str, argv: list[str]) -> dict | None:
+    """This script with ``--child argv`` in a fresh process (its own peak RSS): the parsed
+    ``RESULT`` line, or None after printing the child's error."""
+    out = subprocess.run(
+        [sys.executable, __file__, "--child", *argv],
+        capture_output=True,
+        text=True,
+        env=dict(os.environ, PYTHONPATH=str(ROOT)),
+    )
+    line = [x for x in out.stdout.splitlines() if x.startswith("RESULT ")]
+    if not line:
+        print(f"{label} failed:\n{out.stderr[-2000:]}")
+        return None
+    return json.loads(line[0][7:])
 
 
 def main() -> None:
@@ -235,39 +245,20 @@ def main() -> None:
     args = ap.parse_args()
     if args.child:
         if args.breakdown:
-            import yaml
-
-            cfg = yaml.safe_load((ROOT / "configs" / "model" / f"{args.model}.yaml").read_text())
-            print("RESULT " + json.dumps(breakdown(cfg, args.dtype)))
+            print("RESULT " + json.dumps(breakdown(_model_cfg(args.model), args.dtype)))
             return
         res = child(args.model, args.batch[0], args.steps, args.dtype, args.mu_dtype)
         print("RESULT " + json.dumps(res))
         return
     results = []
     for b in args.batch:
-        cmd = [
-            sys.executable,
-            __file__,
-            "--child",
-            "--model",
-            args.model,
-            "--batch",
-            str(b),
-            "--steps",
-            str(args.steps),
-            "--dtype",
-            args.dtype,
-            "--mu-dtype",
-            args.mu_dtype,
-        ]
-        out = subprocess.run(
-            cmd, capture_output=True, text=True, env=dict(os.environ, PYTHONPATH=str(ROOT))
+        r = _run_child(
+            f"batch {b}",
+            ["--model", args.model, "--batch", str(b), "--steps", str(args.steps)]
+            + ["--dtype", args.dtype, "--mu-dtype", args.mu_dtype],
         )
-        line = [x for x in out.stdout.splitlines() if x.startswith("RESULT ")]
-        if not line:
-            print(f"batch {b} failed:\n{out.stderr[-2000:]}")
+        if r is None:
             continue
-        r = json.loads(line[0][7:])
         results.append(r)
         print(
             f"model={r['model']} batch={b} {r['dtype']} on {r['device']}: params {r['params_M']:.1f} M, "
@@ -290,18 +281,10 @@ def main() -> None:
                     f"{168 / r['median_step_s']:.1f}x faster, {21.4 / max(r['peak_rss_gb'], 1e-9):.1f}x less memory"
                 )
     if args.breakdown:
-        cmd = [sys.executable, __file__, "--child", "--breakdown", "--model", args.model]
-        out = subprocess.run(
-            cmd + ["--dtype", args.dtype],
-            capture_output=True,
-            text=True,
-            env=dict(os.environ, PYTHONPATH=str(ROOT)),
+        parts = _run_child(
+            "breakdown", ["--breakdown", "--model", args.model, "--dtype", args.dtype]
         )
-        line = [x for x in out.stdout.splitlines() if x.startswith("RESULT ")]
-        if not line:
-            print(f"breakdown failed:\n{out.stderr[-2000:]}")
-        else:
-            parts = json.loads(line[0][7:])
+        if parts is not None:
             total = sum(parts.values())
             print(f"parts of the batch-1 step timed alone (sum {total:.1f} s):")
             for k, v in sorted(parts.items(), key=lambda kv: -kv[1]):

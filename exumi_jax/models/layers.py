@@ -63,7 +63,8 @@ def scan_frames(fn: Callable[[jax.Array], Any], frames: jax.Array, remat: bool) 
 
     Without ``remat``: one call on the ``(B * T, ...)`` batch (largest convolutions). With
     ``remat``: one checkpointed call per frame, so that the backward pass holds one frame's
-    activations at a time (paper VAE: 3.2 -> 2.7 GB of step temporaries, +8 % step time).
+    activations at a time (paper VAE: 3.2 -> 2.7 GB of step temporaries, for one more VAE
+    forward per frame).
     That needs a memory-minimising scheduler: XLA:CPU's default concurrency-optimised one keeps
     the recomputed activations alive as long as stored ones would (same memory with and without
     checkpoints), which :mod:`exumi_jax.xla_flags` switches off. Not a ``lax.scan``: on XLA:CPU

@@ -180,7 +180,8 @@ def run(cfg: PretrainConfig, progress: bool = True, stop_at: int | None = None) 
             wait += time.perf_counter() - t0
             state, metrics = train_step(state, shard_batch(host, mesh))
             if not trimmed:  # that call compiled the step: give the compiler's heap back
-                trimmed = release_host_memory() or True
+                release_host_memory()
+                trimmed = True
             step += 1
             n_log += 1
             bar.update(1)
