@@ -276,10 +276,15 @@ def main() -> None:
     if args.model == "paper":
         for r in results:
             if r["batch"] == 1:
-                print(
-                    f"vs reference PyTorch (168 s, 21.4 GB per batch-1 fp32 step): "
-                    f"{168 / r['median_step_s']:.1f}x faster, {21.4 / max(r['peak_rss_gb'], 1e-9):.1f}x less memory"
-                )
+                # the reference PyTorch TPP re-timed on the 2-core reference machine with
+                # PyTorch 2.15 (EMA off; with its EMA copy it runs out of 24 GB): fp32 110 s in
+                # 23.15 GiB, bf16 autocast (AMX matmuls) 54.1 s in 18.6 GiB
+                for name, ref_s, ref_gb in (("fp32", 110.0, 24.86), ("bf16", 54.1, 19.97)):
+                    print(
+                        f"vs reference PyTorch {name} ({ref_s:g} s, {ref_gb:.1f} GB per batch-1 "
+                        f"step): {ref_s / r['median_step_s']:.1f}x faster, "
+                        f"{ref_gb / max(r['peak_rss_gb'], 1e-9):.1f}x less memory"
+                    )
     if args.breakdown:
         parts = _run_child(
             "breakdown", ["--breakdown", "--model", args.model, "--dtype", args.dtype]

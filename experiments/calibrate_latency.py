@@ -4,6 +4,8 @@
         [video_start=UNIX_SECONDS] [intrinsics=gopro.json] [marker_id=4] [marker_size=0.06] [axis=x]
 
 ``POSES.npz`` holds ``time`` (N,) float64 board-clock s and ``pose`` (N, 7) xyz + xyzw.
+The video's start defaults to its GoPro timecode (to the frame), else its MP4 creation time
+(UTC, 1 s); ``video_start=`` wins over both.
 Writes ``latency.json`` (``latency_s``: board time = camera time + latency_s) and a PNG of
 both curves before and after alignment. Exits 1 with a one-line reason when the fit fails.
 """
@@ -27,7 +29,7 @@ class CalibrateLatencyConfig:
     video: str = "???"
     poses: str = "???"
     out: str = "latency.json"
-    video_start: float | None = None  # unix s; default: the MP4 creation time (UTC)
+    video_start: float | None = None  # unix s; default: the timecode, else the creation time
     intrinsics: str | None = None  # GoPro fisheye JSON; without it the fit uses pixels
     marker_id: int | None = None  # default: the id seen most often
     marker_size: float = 0.06  # m, printed side length (used with intrinsics)
@@ -73,6 +75,7 @@ def run(cfg: CalibrateLatencyConfig) -> dict:
     print(f"latency {res['latency_s'] * 1e3:.2f} ms  ({res['verdict']})")
     print(f"  correlation {res['correlation']:.4f}, residual MSE {res['residual_mse']:.4f}")
     print(f"  marker {res['marker_id']} seen in {res['detections']} / {res['frames']} frames")
+    print(f"  video start {res['video_start']:.3f} ({res['video_start_source']})")
     print(f"  wrote {cfg.out}" + (f" and {res['plot']}" if "plot" in res else ""))
     return res
 

@@ -9,27 +9,19 @@ Re-running the same command resumes from ``run_dir``.
 from __future__ import annotations
 
 import logging
-import sys
 
 import hydra
 from omegaconf import DictConfig
 
-from exumi_jax.config import ConfigError, register_schema, to_dataclass
+from exumi_jax.config import register_schema, run_or_exit
 from exumi_jax.training.config import PretrainConfig
 from exumi_jax.training.pretrain import run
 
 register_schema("pretrain_schema", PretrainConfig)
 
 
-@hydra.main(config_path="../configs", config_name="pretrain", version_base="1.3")
-def main(cfg: DictConfig) -> None:
-    for name in ("absl", "orbax", "jax", "grain"):  # keep the console to progress and results
-        logging.getLogger(name).setLevel(logging.WARNING)
-    try:
-        result = run(to_dataclass(cfg, PretrainConfig))
-    except (ConfigError, FileNotFoundError, FileExistsError, KeyError) as err:
-        print(f"error: {err}", file=sys.stderr)
-        sys.exit(2)
+def pretrain(cfg: PretrainConfig) -> dict:
+    result = run(cfg)
     train, ev = result["train"], result["eval"]
     print(f"step {result['step']}: train loss {train.get('train/loss', float('nan')):.4f}", end="")
     if ev:
@@ -38,6 +30,14 @@ def main(cfg: DictConfig) -> None:
             end="",
         )
     print(f"\ncheckpoints: {result['checkpoints']}")
+    return result
+
+
+@hydra.main(config_path="../configs", config_name="pretrain", version_base="1.3")
+def main(cfg: DictConfig) -> None:
+    for name in ("absl", "orbax", "jax", "grain"):  # keep the console to progress and results
+        logging.getLogger(name).setLevel(logging.WARNING)
+    run_or_exit(pretrain, cfg, PretrainConfig)
 
 
 if __name__ == "__main__":

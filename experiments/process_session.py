@@ -1,11 +1,14 @@
 """Raw session -> dataset, with the data-usability report.
 
     python -m experiments.process_session session=DIR out=dataset.zarr [latency_s=0.087]
-        [resolution=224] [rgb_resolution=224] [min_frames=30] [max_pose_gap_s=0.1] ...
+        [video_starts=starts.json] [resolution=224] [rgb_resolution=224] [min_frames=30] ...
 
 Every key of :class:`exumi_jax.data.session.ProcessConfig` can be set. Appends to ``out`` if
 it exists (re-running is idempotent). Writes ``DIR/processed/report.json`` (and
 ``latency.json`` + plot when the latency is fitted here) and prints the report table.
+Each video starts at its GoPro timecode (to the frame), else its MP4 creation time (1 s);
+``video_starts=starts.json`` (``{"demo_000.mp4": 1765000011.237, ...}``) wins over both.
+The report and the dataset's attrs record which (``video_start_sources``).
 Exits 1 with a one-line error naming the file at fault when the session is unusable.
 """
 

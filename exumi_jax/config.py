@@ -9,6 +9,7 @@ problems as one :class:`ConfigError` line.
 
 from __future__ import annotations
 
+import os
 import sys
 from collections.abc import Callable
 from typing import Any, TypeVar
@@ -56,10 +57,50 @@ def run_or_exit(
     errors: tuple[type[BaseException], ...] = (),
     code: int = 1,
 ) -> Any:
-    """Entry-point body: bind ``cfg`` to ``cls``, call ``fn``; a ConfigError or one of
-    ``errors`` ends the process with a one-line ``error: ...`` on stderr and exit ``code``."""
+    """Entry-point body: bind ``cfg`` to ``cls``, call ``fn``; any error ends the process with
+    one ``error: ...`` line on stderr naming the cause (the file, key or frame at fault is in
+    the message of the project's errors) and exit ``code`` (2 for a bad config value).
+
+    ``HYDRA_FULL_ERROR=1`` re-raises instead, with the traceback. ``errors`` is kept for
+    callers that list what they expect; every exception is reported the same way.
+    """
+    del errors
     try:
-        return fn(to_dataclass(cfg, cls))
-    except (ConfigError, *errors) as err:
-        print(f"error: {err}", file=sys.stderr)
-        sys.exit(code)
+        obj = to_dataclass(cfg, cls)
+    except ConfigError as err:
+        _exit(err, 2)
+    try:
+        return fn(obj)
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        sys.exit(130)
+    except Exception as err:  # noqa: BLE001 - the one place that turns errors into a line
+        _exit(err, code)
+
+
+def _exit(err: BaseException, code: int) -> None:
+    if os.environ.get("HYDRA_FULL_ERROR") == "1":
+        raise err
+    print(f"error: {error_line(err)}", file=sys.stderr)
+    sys.exit(code)
+
+
+# errors whose message already says what is wrong and where (no type name, no hint needed)
+_EXPECTED = (ConfigError, FileNotFoundError, FileExistsError, PermissionError)
+
+
+def error_line(err: BaseException) -> str:
+    """One line for an error: its message (the first line; ``KeyError`` without its quotes), and
+    for errors of other libraries the exception type and a hint where the traceback is."""
+    msg = err.args[0] if isinstance(err, KeyError) and err.args else str(err)
+    msg = str(msg).strip()
+    lines = [ln for ln in msg.splitlines() if ln.strip()]
+    line = lines[0] if lines else type(err).__name__
+    if isinstance(err, _EXPECTED) or _project_error(err):
+        return line
+    return f"{type(err).__name__}: {line} (HYDRA_FULL_ERROR=1 shows the traceback)"
+
+
+def _project_error(err: BaseException) -> bool:
+    """Errors raised by this package carry a message naming the file, key or frame at fault."""
+    return type(err).__module__.startswith("exumi_jax")

@@ -7,8 +7,9 @@ Measured on the 2-core reference machine at ``model=paper`` (``benchmarks/train_
   ones, so ``jax.checkpoint`` saved no memory at all; the memory-minimising scheduler lets the
   per-frame VAE checkpoints work (3.2 -> 2.7 GB of temporaries).
 - ``xla_cpu_experimental_ynn_fusion_type=`` (empty: no YNNPACK fusions): YNNPACK runs a 3 x 3
-  convolution's weight gradient at ~40 GFLOP/s, Eigen at ~100 (forward and input gradient are
-  equal), so a VAE ResBlock's forward + backward is 1.6x faster without it.
+  convolution's weight gradient 2.2x slower than Eigen (``benchmarks/xla_cpu_kernels.py``;
+  forward and input gradient are equal), so a VAE ResBlock's forward + backward is 1.6x faster
+  without it.
 
 Flags already in ``XLA_FLAGS`` win, and nothing is added when ``EXUMI_XLA_DEFAULTS=0`` or for a
 jaxlib other than the pinned minor version (unknown XLA flags abort the process). XLA reads the

@@ -2,12 +2,18 @@
 
 from __future__ import annotations
 
+import os
+import tempfile
 from pathlib import Path
 
 import pytest
 
 from exumi_jax.assets import SENSOR_LEFT
 from exumi_jax.data.synthetic import SyntheticConfig, generate_dataset
+
+# derived statistics (and generated defaults) go to a cache folder: keep the tests' own, so the
+# suite never reads or fills the user's ~/.cache/exumi_jax (subprocesses inherit it)
+os.environ["EXUMI_CACHE"] = tempfile.mkdtemp(prefix="exumi_test_cache_")
 
 
 @pytest.fixture(scope="session")

@@ -1,17 +1,46 @@
-"""Hydra config tree: every preset parses and validates; misspelt keys are errors."""
+"""Hydra config tree: every preset composes, binds to its dataclass and validates; misspelt
+keys and resolutions the VAE cannot divide are errors."""
 
+import dataclasses
+import importlib
 from pathlib import Path
 
+import jax
+import jax.numpy as jnp
 import pytest
 import yaml
 from hydra import compose, initialize_config_dir
+from hydra.core.config_store import ConfigStore
 from omegaconf import OmegaConf
 
+import experiments.pretrain  # noqa: F401  (registers the pretrain schema with Hydra)
 from exumi_jax.config import ConfigError, to_dataclass
 from exumi_jax.data.default_dataset import DataConfig, resolve_dataset
 from exumi_jax.data.synthetic import SyntheticConfig
+from exumi_jax.models.tpp import TPPConfig
+from exumi_jax.training.config import PretrainConfig, tpp_config
+from exumi_jax.training.pretrain import build_model
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+GROUPS = ("data", "model", "trainer", "ablation")
+PRESETS = [(g, p.stem) for g in GROUPS for p in sorted((CONFIGS / g).glob("*.yaml"))]
+
+
+def compose_pretrain(*overrides: str) -> PretrainConfig:
+    """``configs/pretrain.yaml`` composed by Hydra with ``overrides`` and bound to the schema."""
+    with initialize_config_dir(config_dir=str(CONFIGS), version_base="1.3"):
+        return to_dataclass(compose("pretrain", overrides=list(overrides)), PretrainConfig)
+
+
+def _assert_bound(raw: dict, obj, where: str) -> None:
+    """Every value written in a YAML preset reached the dataclass (not a schema default)."""
+    for key, want in raw.items():
+        assert hasattr(obj, key), f"{where}.{key} is not a field"
+        got = getattr(obj, key)
+        if isinstance(want, dict):
+            _assert_bound(want, got, f"{where}.{key}")
+        else:
+            assert got == want, f"{where}.{key}: YAML {want!r}, bound {got!r}"
 
 
 def test_groups_exist_with_tiny_presets():
@@ -21,13 +50,117 @@ def test_groups_exist_with_tiny_presets():
         assert (CONFIGS / group / "tiny.yaml").exists(), group
 
 
-@pytest.mark.parametrize("name", sorted(p.stem for p in (CONFIGS / "data").glob("*.yaml")))
-def test_data_presets_validate(name):
-    cfg = to_dataclass(OmegaConf.load(CONFIGS / "data" / f"{name}.yaml"), DataConfig)
-    assert isinstance(cfg.synthetic, SyntheticConfig)
+def test_every_group_has_presets():
+    found = {g for g, _ in PRESETS}
+    assert found == set(GROUPS)
+    assert {n for g, n in PRESETS if g == "model"} >= {"tiny", "small", "paper"}
+    assert {n for g, n in PRESETS if g == "trainer"} >= {"tiny", "default"}
+    assert len([n for g, n in PRESETS if g == "ablation"]) == 5
+
+
+@pytest.mark.parametrize("group, name", PRESETS)
+def test_every_preset_composes_binds_and_validates(group, name):
+    """Each preset of each group, composed into ``pretrain.yaml`` by Hydra (as the CLI does),
+    binds to :class:`PretrainConfig` with its YAML values, and the parts built from it
+    (TPP config, optimizer config) validate."""
+    override = f"+ablation={name}" if group == "ablation" else f"{group}={name}"
+    cfg = compose_pretrain(override)
+    raw = yaml.safe_load((CONFIGS / group / f"{name}.yaml").read_text())
+    _assert_bound(raw, getattr(cfg, group), group)
+    if group in ("model", "ablation"):
+        assert getattr(cfg, group).name == name
+    assert cfg.run_dir == f"runs/pretrain_{cfg.model.name}_{cfg.ablation.name}"
+    assert isinstance(cfg.data.synthetic, SyntheticConfig)
+    tpp = tpp_config(cfg)
+    assert isinstance(tpp, TPPConfig)
+    assert (tpp.use_history, tpp.use_action, tpp.use_rgb) == (
+        cfg.ablation.use_history,
+        cfg.ablation.use_action,
+        cfg.ablation.use_rgb,
+    )
+    assert tpp.resolution == cfg.model.resolution and tpp.vae == cfg.model.vae
+    assert cfg.trainer.optim().max_steps == cfg.trainer.max_steps
+
+
+def test_defaults_compose_to_the_small_model_and_full_inputs():
+    cfg = compose_pretrain()
+    assert (cfg.model.name, cfg.ablation.name, cfg.trainer.max_steps) == ("small", "full", 100)
+    assert cfg.data.path == "" and cfg.data.synthetic.resolution == 64
+
+
+@pytest.mark.parametrize("model", ["tiny", "small"])
+def test_model_presets_trace_loss_and_predict(model):
+    """The preset's shapes fit together end to end (abstract evaluation: no weights, no
+    compilation). The paper preset is composed and validated above but not traced: that alone
+    takes longer than the rest of this file."""
+    cfg = compose_pretrain(f"model={model}")
+    r, rr, a = cfg.model.resolution, cfg.model.rgb_resolution, cfg.pipeline.num_actions
+    s = jax.ShapeDtypeStruct
+    batch = {
+        "tactile_history": s((2, 4, r, r, 3), jnp.float32),
+        "tactile_future": s((2, 4, r, r, 3), jnp.float32),
+        "actions": s((2, a, 10), jnp.float32),
+        "rgb": s((2, rr, rr, 3), jnp.float32),
+        "frame_indices": s((2, 8), jnp.int32),
+    }
+
+    def run(b, key):
+        m = build_model(cfg)
+        return m.loss(b, key)[0], m.predict(b, key, steps=2)
+
+    loss, pred = jax.eval_shape(run, batch, jax.random.key(0))
+    assert loss.shape == () and pred.shape == (2, 4, r, r, 3)
+
+
+def test_paper_preset_shapes():
+    """The paper model is too large to build in a test: check what its config implies."""
+    tpp = tpp_config(compose_pretrain("model=paper"))
+    assert tpp.resolution == 224 and tpp.vae.downsample == 16
+    assert (tpp.resolution // tpp.vae.downsample, tpp.vae.latent_channels) == (14, 16)
+    assert tpp.fusion.width == 768 and tpp.fusion.depth == tpp.fusion.decoder_depth == 12
+
+
+@pytest.mark.parametrize(
+    "overrides, res, factor",
+    [
+        (["model=tiny", "model.resolution=30"], 30, 4),
+        (["model=small", "model.resolution=60"], 60, 8),
+        (["model=paper", "model.resolution=200"], 200, 16),
+        (["model=tiny", "model.fusion.patch_size=3"], 32, 12),  # 8 x 8 latents, 3 x 3 patches
+    ],
+)
+def test_resolution_the_vae_cannot_divide_is_refused(overrides, res, factor):
+    with pytest.raises(ConfigError, match=rf"resolution {res} must be divisible .* = {factor}$"):
+        compose_pretrain(*overrides)
+
+
+def test_resolution_check_also_guards_the_model_config():
+    base = tpp_config(compose_pretrain("model=tiny"))
+    with pytest.raises(ValueError, match="resolution 34 must be divisible"):
+        TPPConfig(**dict(dataclasses.asdict(base), resolution=34, vae=base.vae, fusion=base.fusion))
+
+
+ENTRY_POINTS = sorted(p.stem for p in CONFIGS.glob("*.yaml") if p.stem != "pretrain")
+
+
+@pytest.mark.parametrize("name", ENTRY_POINTS)
+def test_other_entry_point_configs_compose_and_bind(name):
+    """Every other primary config composes with its schema (``experiments/<name>.py``) and binds
+    once its mandatory values are given; leaving one out is an error, not a silent ``???``."""
+    importlib.import_module(f"experiments.{name}")  # registers <name>_schema
+    cls = OmegaConf.get_type(ConfigStore.instance().load(f"{name}_schema.yaml").node)
+    with initialize_config_dir(config_dir=str(CONFIGS), version_base="1.3"):
+        missing = sorted(OmegaConf.missing_keys(compose(name)))
+        if missing:
+            with pytest.raises(ConfigError):
+                to_dataclass(compose(name, overrides=[f"{k}=x" for k in missing[1:]]), cls)
+        built = to_dataclass(compose(name, overrides=[f"{k}=x" for k in missing]), cls)
+    assert isinstance(built, cls) and all(getattr(built, k) == "x" for k in missing)
 
 
 def test_ablations_switch_inputs_only():
+    """The ablation presets themselves (that the built model honours them is checked in
+    test_conditioning.py)."""
     expected = {
         "full": (True, True, True),
         "no_action": (True, False, True),
@@ -35,6 +168,7 @@ def test_ablations_switch_inputs_only():
         "no_history": (False, True, True),
         "history_only": (True, False, False),
     }
+    assert {n for g, n in PRESETS if g == "ablation"} == set(expected)
     for name, flags in expected.items():
         cfg = yaml.safe_load((CONFIGS / "ablation" / f"{name}.yaml").read_text())
         assert set(cfg) == {"name", "use_history", "use_action", "use_rgb"}

@@ -3,17 +3,44 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from exumi_jax import geometry
-from exumi_jax.hw.controller import REFERENCE, ControllerTransform, calibrate
+from exumi_jax.hw.controller import ControllerTransform, calibrate
+
+
+def _rx(a):
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
+
+
+def _ry(a):
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
+
+
+def _rz(a):
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
 
 
 def test_reference_transform_composes_camera_and_tcp_offsets():
-    t = ControllerTransform.reference().T_ctrl_tcp
-    r = Rotation.from_euler("xyz", REFERENCE["camera_euler_deg"], degrees=True).as_matrix()
-    np.testing.assert_allclose(t[:3, :3], r)
-    np.testing.assert_allclose(t[:3, 3], REFERENCE["camera_offset"] + r @ REFERENCE["tcp_offset"])
+    # the reference mount, typed in by hand: the camera in the controller frame (m; extrinsic
+    # x, y, z angles, deg), and the TCP in the camera frame (m)
+    cam_in_ctrl = np.array([0.03227652, -0.0598839, -0.0737011])
+    ax, ay, az = np.deg2rad([16.2832578, -1.30209369, 23.76593208])
+    tcp_in_cam = np.array([0.0, 0.080, 0.10365])
+    r = _rz(az) @ _ry(ay) @ _rx(ax)  # extrinsic: about x first, then y, then z
+    ref = ControllerTransform.reference()
+    t = ref.T_ctrl_tcp
+    np.testing.assert_allclose(t[:3, :3], r, atol=1e-12)
+    np.testing.assert_allclose(t[:3, 3], cam_in_ctrl + r @ tcp_in_cam, atol=1e-12)
+    np.testing.assert_array_equal(t[3], [0, 0, 0, 1])
     # identity controller pose -> the TCP pose is the transform itself
-    tcp = ControllerTransform.reference().apply(np.array([[0, 0, 0, 0, 0, 0, 1.0]]))
+    tcp = ref.apply(np.array([[0, 0, 0, 0, 0, 0, 1.0]]))
     np.testing.assert_allclose(geometry.pose_to_mat(tcp[:, :3], tcp[:, 3:])[0], t, atol=1e-12)
+    # a controller at p, turned 90 deg about the world z: the TCP offset turns with it
+    p, turn = np.array([1.0, 2.0, 0.5]), np.array([[0, -1, 0], [1, 0, 0], [0, 0, 1.0]])
+    tcp = ref.apply(np.array([[*p, 0, 0, np.sqrt(0.5), np.sqrt(0.5)]]))[0]
+    np.testing.assert_allclose(tcp[:3], p + turn @ t[:3, 3], atol=1e-12)
+    np.testing.assert_allclose(Rotation.from_quat(tcp[3:]).as_matrix(), turn @ r, atol=1e-12)
 
 
 def test_json_roundtrip_both_forms(tmp_path):

@@ -82,8 +82,12 @@ def test_ambiguous_channel_order_needs_to_be_told(tmp_path):
     ep["timestamp"] = np.arange(4.0)
     store = create_dataset(tmp_path / "a.zarr")
     store.append_episode(ep)
-    with pytest.raises(ConvertError, match="tactile_order=exumi|reference"):
+    with pytest.raises(ConvertError) as err:
         import_dataset(tmp_path / "a.zarr", tmp_path / "b.zarr", progress=False)
+    msg = str(err.value)  # says why, and the exact option that settles it
+    assert "cannot tell the tactile channel order" in msg, msg
+    assert msg.endswith("pass tactile_order=exumi|reference"), msg
+    assert "[100.0, 100.0, 100.0]" in msg, msg  # the channel means it saw
     res = import_dataset(
         tmp_path / "a.zarr", tmp_path / "b.zarr", tactile_order="exumi", progress=False
     )

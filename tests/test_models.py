@@ -97,21 +97,47 @@ def _cond(m, batch):
     return m._condition(m.to_tokens(mean), batch)
 
 
+def _open_head(m: TPP, seed: int = 0) -> TPP:
+    """Random values for the head's zero-initialised layers (output, AdaLN modulations).
+
+    At initialisation the head's output layer is zero: its noise estimate is 0 whatever the
+    condition, so ``predict`` ignores every input and an invariance check on it proves
+    nothing. Training opens that path after a few steps; this does it directly."""
+    state = nnx.state(m.head, nnx.Param)
+    leaves, treedef = jax.tree.flatten(nnx.to_pure_dict(state))
+    keys = jax.random.split(jax.random.key(seed), len(leaves))
+    leaves = [
+        0.1 * jax.random.normal(k, x.shape, x.dtype) if not np.any(np.asarray(x)) else x
+        for k, x in zip(keys, leaves, strict=True)
+    ]
+    nnx.replace_by_pure_dict(state, jax.tree.unflatten(treedef, leaves))
+    nnx.update(m.head, state)
+    return m
+
+
 @pytest.mark.parametrize(
     "flag, key",
     [("use_action", "actions"), ("use_rgb", "rgb"), ("use_history", "tactile_history")],
 )
 def test_switched_off_inputs_do_not_reach_the_output(flag, key):
-    off = TPP(tiny_cfg(**{flag: False}), rngs=nnx.Rngs(0))
-    on = TPP(tiny_cfg(), rngs=nnx.Rngs(0))
+    off = _open_head(TPP(tiny_cfg(**{flag: False}), rngs=nnx.Rngs(0)))
+    on = _open_head(TPP(tiny_cfg(), rngs=nnx.Rngs(0)))
     a, b = make_batch(seed=1), make_batch(seed=1)
     b[key] = make_batch(seed=2)[key]
+    if key == "rgb":  # a flat colour: the RGB encoder pools globally, two noise images look alike
+        b[key] = jnp.broadcast_to(b[key][:, :1, :1], b[key].shape)
     np.testing.assert_array_equal(_cond(off, a), _cond(off, b))
     assert not np.allclose(_cond(on, a), _cond(on, b))
-    pa = off.predict(a, jax.random.key(3), steps=2)
-    pb = off.predict(b, jax.random.key(3), steps=2)
-    if key != "tactile_history":
-        np.testing.assert_array_equal(pa, pb)
+    # the prediction too, the history-off model included: its predict still encodes the
+    # history frames (for the latent shape) but nothing of them reaches the condition
+    # (3 DDIM steps: with 2, the first step's clipped x0 leaves the condition almost no say)
+    pa = off.predict(a, jax.random.key(3), steps=3)
+    pb = off.predict(b, jax.random.key(3), steps=3)
+    np.testing.assert_array_equal(pa, pb)
+    qa = on.predict(a, jax.random.key(3), steps=3)
+    qb = on.predict(b, jax.random.key(3), steps=3)
+    # not vacuous: the full model's prediction moves (measured max 9.5e-4 for rgb, 0.45 actions)
+    assert float(jnp.max(jnp.abs(qa - qb))) > 1e-4
 
 
 def test_null_embeddings_are_learned_not_zeros():
@@ -127,11 +153,13 @@ def test_temporal_embedding_follows_the_drawn_frame_offsets(model):
     assert not np.allclose(_cond(model, a), _cond(model, b))
 
 
-def _trained(cfg, train_vae=True, updates=2):
+def _trained(cfg, train_vae=True, updates=2, weight_decay=0.05):
     """Params before and after ``updates`` AdamW steps (the first warmup step has lr 0)."""
     model = TPP(cfg, rngs=nnx.Rngs(0))
     graphdef, template, rest = nnx.split(model, nnx.Param, ...)
-    optim = OptimConfig(lr=1e-2, warmup_steps=1, max_steps=10, train_vae=train_vae)
+    optim = OptimConfig(
+        lr=1e-2, warmup_steps=1, max_steps=10, train_vae=train_vae, weight_decay=weight_decay
+    )
     tx = make_optimizer(optim, nnx.to_pure_dict(template))
     _, _, state = init_state(model, tx, seed=0)
     bind = ModelBinder(graphdef, template, rest)
@@ -177,7 +205,57 @@ def test_vae_learns_only_when_trainable(train_vae):
     assert not _unchanged(before["fusion"], after["fusion"])
 
 
-def test_bfloat16_compute_option_runs():
+def test_null_embeddings_are_trained_when_their_input_is_off():
+    """Every input off: the null embeddings stand in for all of them and must learn. Without
+    weight decay a parameter changes only if it gets a gradient. Four updates: the first has
+    lr 0, and the zero-initialised head passes no gradient to the condition until its output
+    and then its AdaLN layers have moved."""
+    cfg = tiny_cfg(use_history=False, use_action=False, use_rgb=False)
+    _, before, after, _ = _trained(cfg, updates=4, weight_decay=0.0)
+    for part, name in (("fusion", "null_history"), ("fusion", "null_action"), (None, "null_rgb")):
+        x, y = (t[part][name] if part else t[name] for t in (before, after))
+        assert not np.array_equal(x, y), f"{name} got no gradient"
+    # ... while the encoders of the switched-off inputs get none
+    for x, y in (
+        (before["fusion"]["tok_in"], after["fusion"]["tok_in"]),
+        (before["fusion"]["act_in"], after["fusion"]["act_in"]),
+        (before["rgb"], after["rgb"]),
+    ):
+        assert _unchanged(x, y)
+
+
+def test_bfloat16_compute_option_computes_in_bfloat16():
+    """Mixed precision: float32 parameters, bfloat16 compute in every convolution, dense,
+    attention and layer-norm module; the result is close to float32 but not the same."""
+    m16 = TPP(tiny_cfg(), rngs=nnx.Rngs(0), dtype=jnp.bfloat16)
+    m32 = TPP(tiny_cfg(), rngs=nnx.Rngs(0))
+    kinds = (nnx.Conv, nnx.Linear, nnx.LinearGeneral, nnx.MultiHeadAttention, nnx.LayerNorm)
+    mods = [(path, m) for path, m in nnx.iter_modules(m16) if isinstance(m, kinds)]
+    assert len(mods) > 30
+    for path, m in mods:
+        assert m.dtype == jnp.bfloat16, path
+    for x, y in zip(
+        jax.tree.leaves(nnx.state(m16, nnx.Param)),
+        jax.tree.leaves(nnx.state(m32, nnx.Param)),
+        strict=True,
+    ):
+        assert x.dtype == jnp.float32
+        np.testing.assert_array_equal(x, y)
+    # the same float32 inputs: only the compute precision differs
+    batch = make_batch()
+    c16, c32 = _cond(m16, batch), _cond(m32, batch)
+    assert c16.dtype == jnp.bfloat16 and c32.dtype == jnp.float32
+    err = np.abs(np.asarray(c16, np.float32) - np.asarray(c32))
+    # layer-normed values of scale 1: bf16 keeps 8 bits (measured max 0.022, mean 0.0045)
+    assert 1e-4 < float(err.mean()) < 0.02 and float(err.max()) < 0.15
+    z16, _ = m16.vae.encode(batch["tactile_history"][:, 0])
+    z32, _ = m32.vae.encode(batch["tactile_history"][:, 0])
+    assert z16.dtype == jnp.bfloat16
+    np.testing.assert_allclose(np.asarray(z16, np.float32), z32, atol=0.1)
+    assert not np.array_equal(np.asarray(z16, np.float32), z32)
+
+
+def test_bfloat16_loss_runs():
     model = TPP(tiny_cfg(), rngs=nnx.Rngs(0), dtype=jnp.bfloat16)
     batch = {
         k: (v.astype(jnp.bfloat16) if v.dtype == jnp.float32 else v)

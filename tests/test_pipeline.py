@@ -2,10 +2,18 @@
 
 import numpy as np
 import pytest
+import zarr
+from scipy.spatial.transform import Rotation
 
-from exumi_jax.data.activity import CACHE_NAME, frame_activity
 from exumi_jax.data.chunks import ChunkConfig, ChunkIndex, NoActiveChunksError, split_episodes
-from exumi_jax.data.pipeline import chunk_dataset, make_loader, pipeline_info
+from exumi_jax.data.pipeline import (
+    ChunkSource,
+    PipelineConfig,
+    chunk_dataset,
+    make_loader,
+    pipeline_info,
+)
+from exumi_jax.data.stats import StatsCache, frame_activity
 from exumi_jax.data.store import create_dataset, open_dataset
 from exumi_jax.data.synthetic import SyntheticConfig, generate_dataset
 
@@ -57,13 +65,9 @@ def test_sample_shapes_ranges_and_chunk_geometry(play):
     )
     assert len(samples) == 25
     span = 7 * STRIDE + 1
+    drawn = set()
     for s in samples:
-        assert s["tactile_history"].shape == (4, 20, 20, 3) and s["tactile_future"].shape == (
-            4,
-            20,
-            20,
-            3,
-        )
+        assert s["tactile_history"].shape == s["tactile_future"].shape == (4, 20, 20, 3)
         assert s["tactile_history"].dtype == np.float32
         assert 0.0 <= s["tactile_history"].min() and s["tactile_history"].max() <= 1.0
         assert s["actions"].shape == (span, 10) and s["rgb"].shape == (20, 20, 3)
@@ -73,12 +77,15 @@ def test_sample_shapes_ranges_and_chunk_geometry(play):
         # history: sorted, in the first half, ending at the current frame
         hist, fut = f[:4], f[4:]
         assert np.all(np.diff(hist) > 0)
-        assert start <= hist[0] and hist[-1] == start + 3 * STRIDE < start + 4 * STRIDE
+        assert hist[-1] == start + 3 * STRIDE  # the current frame
+        assert start <= hist[0] and hist[2] < hist[-1]  # 3 drawn from [start, current)
         np.testing.assert_array_equal(fut, start + STRIDE * np.arange(4, 8))
+        drawn.add(tuple(hist[:3] - start))
         # tactile frames are the stored frames, unaugmented
         stored = ds.take(ep, f, keys=["tactile_combined"])["tactile_combined"]
         np.testing.assert_allclose(s["tactile_history"], stored[:4] / 255.0, atol=1e-6)
         np.testing.assert_allclose(s["tactile_future"], stored[4:] / 255.0, atol=1e-6)
+    assert len(drawn) > 10  # the 3 earlier history frames are drawn at random, not fixed
     sym = chunk_dataset(play, seed=0, value_range="symmetric", samples_per_epoch=3)[1]
     assert sym["tactile_history"].min() >= -1.0 and sym["tactile_history"].min() < 0.0
 
@@ -89,20 +96,31 @@ def test_resize_to_model_resolution(play):
 
 
 def test_actions_are_relative_to_the_current_frame(play):
-    s = chunk_dataset(play, seed=0, normalize_actions=False, samples_per_epoch=4)[2]
-    cur = int(s["frame_indices"][3] - s["start"])
-    np.testing.assert_allclose(s["actions"][cur, :9], [0, 0, 0, 1, 0, 0, 0, 1, 0], atol=1e-6)
     ds = open_dataset(play)
-    e0 = ds.episode_bounds(int(s["episode"]))[0]
-    width = ds.array("robot0_gripper_width")[
-        e0 + int(s["start"]) : e0 + int(s["start"]) + len(s["actions"])
-    ]
-    np.testing.assert_allclose(s["actions"][:, 9], width[:, 0])  # absolute width
+    turned = 0
+    for s in chunk_dataset(play, seed=0, normalize_actions=False, samples_per_epoch=8):
+        act, cur = s["actions"], int(s["frame_indices"][3] - s["start"])
+        e0 = ds.episode_bounds(int(s["episode"]))[0]
+        rows = slice(e0 + int(s["start"]), e0 + int(s["start"]) + len(act))  # action_stride 1
+        pos = ds.array("robot0_eef_pos")[rows].astype(np.float64)
+        rot = Rotation.from_rotvec(ds.array("robot0_eef_rot_axis_angle")[rows].astype(np.float64))
+        # by hand, every step in the current TCP frame: R_cur^T (p - p_cur) and R_cur^T R
+        rel = rot[cur].inv() * rot
+        np.testing.assert_allclose(act[:, :3], rot[cur].inv().apply(pos - pos[cur]), atol=2e-6)
+        rot6d = rel.as_matrix()[:, :2, :].reshape(-1, 6)  # the first two rows (UMI)
+        np.testing.assert_allclose(act[:, 3:9], rot6d, atol=2e-6)
+        np.testing.assert_allclose(act[cur, :9], [0, 0, 0, 1, 0, 0, 0, 1, 0], atol=1e-6)
+        width = ds.array("robot0_gripper_width")[rows]
+        np.testing.assert_allclose(act[:, 9], width[:, 0])  # absolute width
+        turned += np.abs(pos - pos[cur]).max() > 0.01 and np.rad2deg(rel.magnitude()).max() > 10
+    assert turned  # a chunk that both moves and turns, so argument order matters
 
 
 def test_action_stats_saved_and_applied(play):
     info = pipeline_info(play, seed=0)
-    assert any(k.startswith("seed0_") for k in open_dataset(play).attrs["action_stats"])
+    cached = list(StatsCache(open_dataset(play)).dir.glob("action_stats_seed0_*.json"))
+    assert len(cached) == 1  # saved in the cache folder, never in the dataset
+    assert "action_stats" not in open_dataset(play).attrs
     raw = np.stack(
         [
             s["actions"]
@@ -113,6 +131,38 @@ def test_action_stats_saved_and_applied(play):
     mean, std = np.asarray(info["action_stats"]["mean"]), np.asarray(info["action_stats"]["std"])
     np.testing.assert_allclose(norm, (raw - mean) / std, rtol=1e-5, atol=1e-5)
     assert np.all(mean[3:9] == 0) and np.all(std[3:9] == 1)
+    # by hand: every chunk of every train episode (339 < 512 samples, so all of them), position
+    # and width statistics; rot6d stays (0, 1)
+    ds = open_dataset(play)
+    split = split_episodes(ds.num_episodes, 0)
+    by_ep = {e: _hand_actions(ds, e) for e in range(ds.num_episodes)}
+
+    def stats(eps):
+        a = np.concatenate([by_ep[e] for e in eps])
+        return a.mean(0), a.std(0)
+
+    train_mean, train_std = stats(split["train"])
+    assert sum(len(by_ep[e]) for e in split["train"]) == 339 * 22
+    np.testing.assert_allclose(mean[[0, 1, 2, 9]], train_mean, rtol=1e-4, atol=1e-7)
+    np.testing.assert_allclose(std[[0, 1, 2, 9]], train_std, rtol=1e-4, atol=1e-7)
+    for eps in (range(ds.num_episodes), split["val"]):  # which differ: not all episodes', not val's
+        m, sd = stats(eps)
+        assert not (np.allclose(m, train_mean, rtol=0.05) and np.allclose(sd, train_std, rtol=0.05))
+
+
+def _hand_actions(ds, e, stride=STRIDE):
+    """Every chunk's actions ``(chunks * span, 4)`` of episode ``e``: position relative to the
+    current frame (scipy, not the pipeline's geometry) and the absolute width."""
+    b0, b1 = ds.episode_bounds(e)
+    pos = ds.array("robot0_eef_pos")[b0:b1].astype(np.float64)
+    rot = Rotation.from_rotvec(ds.array("robot0_eef_rot_axis_angle")[b0:b1].astype(np.float64))
+    width = ds.array("robot0_gripper_width")[b0:b1, 0]
+    span, out = 7 * stride + 1, []
+    for st in range(b1 - b0 - span + 1):
+        cur = st + 3 * stride
+        rel = rot[cur].inv().apply(pos[st : st + span] - pos[cur])
+        out.append(np.concatenate([rel, width[st : st + span, None]], 1))
+    return np.concatenate(out)
 
 
 def test_rejection_returns_only_active_chunks_on_sparse_data(sparse):
@@ -143,8 +193,9 @@ def test_a_retry_draws_a_different_chunk():
     index = ChunkIndex(np.array([40]), np.array([0]), active, np.array([40]), cfg)
     for seed in range(20):
         first = int(np.random.default_rng(seed).integers(len(index)))
-        ep, start, draws = index.draw(np.random.default_rng(seed))
+        ep, start, frames, draws = index.draw(np.random.default_rng(seed))
         assert index.active[np.nonzero(index.start == start)[0][0]]
+        assert 30 in frames  # the one active frame is among the frames returned
         if not index.active[first]:
             assert draws > 1 and start != int(index.start[first])
 
@@ -261,13 +312,107 @@ def test_two_processes_read_disjoint_shards(play):
     assert not keys0 & keys1
 
 
-def test_activity_cached_in_store_and_invalidated(play):
+def test_activity_cached_outside_the_dataset_and_invalidated(play, caplog):
     ds = open_dataset(play)
-    frame_activity(ds, 10.0)
-    arr, attrs = open_dataset(play).read_meta(CACHE_NAME)
-    assert arr.shape == (ds.num_frames, 2) and attrs["pixel_threshold"] == 10.0
+    cache = StatsCache(ds)
+    arr = frame_activity(ds, 10.0)
+    assert arr.shape == (ds.num_frames, 2)
+    files = sorted(p.name for p in cache.dir.glob("activity_*.npy"))
+    assert files == [f"activity_pt10_scale{ds.attrs['tactile']['scale']:g}.npy"]
+    # by hand: a pixel is active when max(brighter, darker) > scale * threshold, per pad half
+    tac = ds.array("tactile_combined")[:]
+    diff = np.maximum(tac[..., 1], tac[..., 2])
+    scale = ds.attrs["tactile"]["scale"]
+
+    def by_hand(t):  # left and right pad: halves of the 20 px wide combined image
+        act = diff > scale * t
+        return np.stack([act[:, :, :10].mean(axis=(1, 2)), act[:, :, 10:].mean(axis=(1, 2))], 1)
+
+    np.testing.assert_allclose(arr, by_hand(10.0), atol=1e-6)
     other = frame_activity(open_dataset(play), 4.0)
-    assert open_dataset(play).read_meta(CACHE_NAME)[1]["pixel_threshold"] == 4.0
-    assert other.sum() >= arr.sum()  # a lower threshold marks at least as many pixels
-    # the episode data itself is untouched
-    assert "tactile_active_share" not in open_dataset(play).keys
+    np.testing.assert_allclose(other, by_hand(4.0), atol=1e-6)  # recomputed, not the old cache
+    assert other.sum() > arr.sum()  # a lower threshold marks strictly more pixels here
+    # a second read comes from the cache (and says so)
+    with caplog.at_level("INFO", logger="exumi_jax.data.stats"):
+        again = frame_activity(open_dataset(play), 4.0)
+    np.testing.assert_array_equal(again, other)
+    assert "reused from the cache" in caplog.text
+    # the dataset itself is untouched
+    assert "tactile_active_share" not in zarr.open_group(str(play), mode="r")["meta"]
+
+
+def test_cache_follows_the_data(tmp_path):
+    """A dataset that changes gets new statistics: the cache is keyed by its content stamps."""
+    path = tmp_path / "d.zarr"
+    generate_dataset(
+        path,
+        SyntheticConfig(episodes=2, seed=4, resolution=16, episode_seconds=1.5),
+        progress=False,
+    )
+    before = StatsCache(open_dataset(path)).dir
+    first = frame_activity(open_dataset(path), 10.0)
+    arr = zarr.open_group(str(path), mode="r+")["data"]["tactile_combined"]
+    frame = arr[3]
+    frame[..., 1] = 255  # a strong bulge everywhere: frame 3 becomes fully active
+    arr[3] = frame
+    ds = open_dataset(path)
+    assert StatsCache(ds).dir != before
+    second = frame_activity(ds, 10.0)
+    assert second[3].tolist() == [1.0, 1.0] and first[3].tolist() != [1.0, 1.0]
+
+
+def test_training_reads_a_read_only_dataset_and_leaves_it_byte_identical(tmp_path):
+    import hashlib
+    import os
+    import stat
+
+    path = tmp_path / "ro.zarr"
+    generate_dataset(
+        path,
+        SyntheticConfig(episodes=3, seed=6, resolution=16, episode_seconds=1.5),
+        progress=False,
+    )
+
+    def digest():
+        h = hashlib.sha256()
+        for f in sorted(p for p in path.rglob("*") if p.is_file()):
+            h.update(str(f.relative_to(path)).encode() + f.read_bytes())
+        return h.hexdigest()
+
+    before = digest()
+    for p in [path, *path.rglob("*")]:
+        p.chmod(p.stat().st_mode & ~(stat.S_IWUSR | stat.S_IWGRP | stat.S_IWOTH))
+    try:
+        cache = tmp_path / "cache"
+        a = _batches(ChunkSource(path, PipelineConfig(), 0, cache).loader("train", 2), 2)
+        b = _batches(ChunkSource(path, PipelineConfig(), 0, cache).loader("train", 2), 2)
+        assert all(_same(x, y) for x, y in zip(a, b, strict=True))
+    finally:
+        for p in [path, *path.rglob("*")]:
+            p.chmod(p.stat().st_mode | stat.S_IWUSR)
+    assert digest() == before
+    assert os.path.isdir(cache / "stats")
+
+
+def test_chunk_source_builds_each_index_once(play, monkeypatch):
+    from exumi_jax.data import pipeline
+
+    calls = {"open": 0, "index": 0}
+    real_open, real_index = pipeline.open_dataset, pipeline.ChunkIndex
+
+    def counting_open(*a, **k):
+        calls["open"] += 1
+        return real_open(*a, **k)
+
+    class CountingIndex(real_index):
+        def __init__(self, *a, **k):
+            calls["index"] += 1
+            super().__init__(*a, **k)
+
+    monkeypatch.setattr(pipeline, "open_dataset", counting_open)
+    monkeypatch.setattr(pipeline, "ChunkIndex", CountingIndex)
+    source = ChunkSource(play, PipelineConfig(), seed=0)
+    for split in ("train", "val"):
+        source.info(split)
+        source.loader(split, 1)
+    assert calls == {"open": 1, "index": 2}

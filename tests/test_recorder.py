@@ -125,14 +125,17 @@ def test_recorder_streams_everything_and_survives_a_dead_camera(tmp_path):
     grip = read_npz_stream(root / "streams" / "gripper")
     assert len(grip["time"]) == s["gripper"]["written"] > 150
     assert 0 in grip["raw"] or grip["raw"].min() < 100  # wrapped readings recorded as is
+    times = {"pose": pose_s["time"], "gripper": grip["time"]}
     for name in ("tactile_left", "tactile_right", "tactile_spare"):
         chunks = read_video_times(root / "streams" / name)
         frames = list(iter_video_stream(root / "streams" / name))
         assert len(frames) == s[name]["written"] and len(chunks) >= 1
-    for stream in (pose_s["time"], grip["time"], np.array([t for t, _ in frames])):
-        assert np.all(np.diff(stream) > 0)  # monotonic, no duplicated timestamps
-    left = list(iter_video_stream(root / "streams" / "tactile_left"))
-    assert len(left) > 50 and len(read_video_times(root / "streams" / "tactile_left")) >= 4
+        times[name] = np.array([t for t, _ in frames])
+    for name in ("tactile_left", "tactile_right"):  # live to the end: many frames, many chunks
+        assert len(times[name]) > 50 and len(read_video_times(root / "streams" / name)) >= 4
+    for name, t in times.items():  # monotonic, across chunk boundaries, no duplicated times
+        assert np.all(np.diff(t) > 0), name
+        assert doc["start_time"] <= t[0] and t[-1] <= doc["stop_time"], name
     assert "REC Y" in out.getvalue() and "tactile_spare" in out.getvalue()
     assert not list(root.rglob(".*"))  # no temporary files left behind
 

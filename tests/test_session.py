@@ -150,15 +150,30 @@ def test_cli(processed, tmp_path):
 
 
 def test_truncated_video_is_a_reported_drop(session, tmp_path):
-    root, _ = session
+    root, truth = session
     s = tmp_path / "s"
     shutil.copytree(root, s)
     v = s / "videos" / "demo_002.mp4"
     v.write_bytes(v.read_bytes()[: v.stat().st_size // 2])  # a copy cut short, as by a full card
     rep = process_session(s, tmp_path / "ds.zarr", CFG)
-    reasons = {d["video"]: d["reason"] for d in rep["demos"]}
-    assert reasons["demo_000.mp4"] == "" and reasons["demo_002.mp4"]
-    assert "creation time" in reasons["demo_002.mp4"] or "demo_002.mp4" in reasons["demo_002.mp4"]
+    by = {d["video"]: d for d in rep["demos"]}
+    # mp4v writes its header (moov) last: a cut copy has no creation time, and says so
+    assert by["demo_002.mp4"]["reason"] == "no creation time in the video container"
+    assert not by["demo_002.mp4"]["kept"] and by["demo_002.mp4"]["frames"] == 0
+    # every other demo is processed as before: demo_000 kept, the rest dropped for their reasons
+    assert [name for name, d in by.items() if d["kept"]] == ["demo_000.mp4"]
+    assert by["demo_000.mp4"]["reason"] == "" and by["demo_000.mp4"]["frames"] == 90
+    assert "tracking gap" in by["demo_001.mp4"]["reason"]
+    assert "shorter than 30 frames" in by["demo_short.mp4"]["reason"]
+    assert "outside the pose stream" in by["demo_late.mp4"]["reason"]
+    assert open_dataset(tmp_path / "ds.zarr").num_episodes == 1
+    # with its start given, the cut video reaches the decoder, which names the file
+    (tmp_path / "starts.json").write_text(json.dumps({"demo_002.mp4": truth.demo_starts[2]}))
+    cfg = ProcessConfig(**{**CFG.__dict__, "video_starts": str(tmp_path / "starts.json")})
+    rep = process_session(s, tmp_path / "ds2.zarr", cfg)
+    by = {d["video"]: d for d in rep["demos"]}
+    assert by["demo_002.mp4"]["reason"] == f"{v}: cannot open the video"
+    assert [name for name, d in by.items() if d["kept"]] == ["demo_000.mp4"]
 
 
 def test_sub_second_video_starts_override_the_mp4_header(session, tmp_path):

@@ -98,14 +98,24 @@ def test_contact_follows_actions_closing_starts_opening_ends():
     for seed in range(3):
         rng = np.random.default_rng(seed)
         obj = sample_object(rng, "sphere")
-        sim = PlaySimulator(obj, rng, duration=3.0)
-        for fs in sim.run():
-            both = fs.contacts[0] is not None and fs.contacts[1] is not None
-            if both:
-                # both pads touching means the fingers are closer than the object is wide
-                assert fs.width < 2 * obj.half_width
-            if fs.width > 2 * obj.half_width + 1e-4:
-                assert fs.contacts[0] is None or fs.contacts[1] is None
+        frames = list(PlaySimulator(obj, rng, duration=3.0).run())
+        both = np.array(
+            [fs.contacts[0] is not None and fs.contacts[1] is not None for fs in frames]
+        )
+        width = np.array([fs.width for fs in frames])
+        # the play really grasps: a run of two-pad contact, and free frames around it
+        assert both.sum() >= 10 and (~both).sum() >= 10, (seed, both.sum())
+        # both pads touching means the fingers are closer than the object is wide
+        assert np.all(width[both] < 2 * obj.half_width)
+        assert not np.any(both[width > 2 * obj.half_width + 1e-4])
+        # contact starts as the gripper closes (grasp) and ends as it opens (release)
+        starts = np.flatnonzero(both[1:] & ~both[:-1]) + 1
+        ends = np.flatnonzero(~both[1:] & both[:-1]) + 1
+        assert len(starts) >= 1 and len(ends) >= 1
+        assert np.all(width[starts] < width[starts - 1])
+        assert np.all(width[ends] > width[ends - 1])
+        assert {frames[i].primitive for i in starts} == {"grasp"}
+        assert {frames[i].primitive for i in ends} == {"release"}
 
 
 def test_left_and_right_see_mirrored_contacts():

@@ -29,9 +29,18 @@ def test_rectify_crop_matches_released_crop(calib, sensor_dir):
     # the released crop is of another capture of the same no-contact scene
     diff = np.abs(ours.astype(int) - released.astype(int))
     assert diff.mean() < 1.5
-    # one pixel off in either direction is clearly worse: the crop origin is exact
-    shifted = tactile.to_gray(calib.ref_raw[calib.row_index, calib.col_index])[64:409, 97:557]
-    assert np.abs(shifted.astype(int) - released.astype(int)).mean() > diff.mean()
+    # the released crop's origin: centre (236, 327) - size / 2, truncated -> row 63, col 97
+    rect = tactile.to_gray(calib.ref_raw[calib.row_index, calib.col_index]).astype(int)
+    np.testing.assert_array_equal(ours, rect[63:408, 97:557])
+    # one pixel off, up or down, left or right or diagonally, is clearly worse than that origin
+    err = {
+        (dr, dc): np.abs(rect[63 + dr : 408 + dr, 97 + dc : 557 + dc] - released).mean()
+        for dr in (-1, 0, 1)
+        for dc in (-1, 0, 1)
+    }
+    assert err[0, 0] == pytest.approx(diff.mean())
+    for shift, e in err.items():
+        assert shift == (0, 0) or e > err[0, 0] + 0.02, (shift, e, err[0, 0])
 
 
 def test_reference_inactive_and_ball_press_active(calib, ball_pair):

@@ -1,4 +1,5 @@
-"""Pretraining: loss falls, resume equality, multi-device equality, CLI, checkpoints."""
+"""Pretraining: loss falls, the trained model uses its inputs, resume equality (parameters, EMA,
+optimizer state, eval), multi-device equality, CLI, checkpoints."""
 
 import json
 import os
@@ -8,16 +9,20 @@ import textwrap
 from pathlib import Path
 
 import jax
+import jax.numpy as jnp
 import numpy as np
+import optax
 import orbax.checkpoint as ocp
 import pytest
 from flax import nnx
 
 from exumi_jax.config import to_dataclass
+from exumi_jax.data.pipeline import chunk_dataset
 from exumi_jax.data.synthetic import SyntheticConfig, generate_dataset
 from exumi_jax.training.config import PretrainConfig
 from exumi_jax.training.logger import MetricsLogger
 from exumi_jax.training.pretrain import build_model, run
+from exumi_jax.training.step import MODEL_KEYS, ModelBinder
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY_MODEL = {
@@ -70,43 +75,122 @@ def rows(run_dir):
     return [json.loads(line) for line in (Path(run_dir) / "metrics.jsonl").read_text().splitlines()]
 
 
-def final_params(run_dir):
+def final_state(run_dir):
+    """``(step, train state)`` of the newest checkpoint: params, opt_state, ema, step, rng."""
     with ocp.CheckpointManager(Path(run_dir).resolve() / "checkpoints") as mngr:
         step = mngr.latest_step()
         state = mngr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore()))[
             "state"
         ]
-    return step, state["params"]
+    return step, state
 
 
-def test_loss_falls_on_tiny_synthetic_data(data, tmp_path):
-    result = run(
-        make_cfg(data, tmp_path / "fall", max_steps=150, log_every=10, warmup_steps=10),
-        progress=False,
-    )
-    losses = [r["train/loss"] for r in rows(tmp_path / "fall") if "train/loss" in r]
-    assert len(losses) == 15
-    assert np.mean(losses[-3:]) < 0.7 * np.mean(losses[:2])
+@pytest.fixture(scope="module")
+def trained(data, tmp_path_factory):
+    """150 steps on the tiny data set, shared by the loss-falls and the conditioning tests."""
+    run_dir = tmp_path_factory.mktemp("fall")
+    cfg = make_cfg(data, run_dir, max_steps=150, log_every=10, warmup_steps=10)
+    return cfg, run(cfg, progress=False), run_dir
+
+
+def test_loss_falls_on_tiny_synthetic_data(trained):
+    _, result, run_dir = trained
+    train = [r for r in rows(run_dir) if "train/loss" in r]
+    assert [r["step"] for r in train] == list(range(10, 151, 10))
+
+    def ratio(key):  # the last five logged values against the first two
+        v = [r[key] for r in train]
+        return np.mean(v[-5:]) / np.mean(v[:2])
+
+    # measured (seed 1 data, 150 steps): total 0.39, diffusion 0.40, recon 0.31, vae_recon 0.37
+    assert ratio("train/loss") < 0.55
+    assert ratio("train/diffusion") < 0.6
+    assert ratio("train/recon") < 0.5
+    assert ratio("train/vae_recon") < 0.55
+    # predicting eps = 0 scores 1.0: the head learnt the noise (measured 0.29)
+    assert np.mean([r["train/diffusion"] for r in train][-5:]) < 0.5
+    # the eval row of the final step is the returned one; both are finite pixel MSEs
     ev = result["eval"]
-    assert 0 < ev["val/mse"] < 1 and 0 < ev["val/mse_shuffled_actions"] < 1
-    assert list((tmp_path / "fall" / "panels").glob("*.png"))
+    evals = [r for r in rows(run_dir) if "val/mse" in r]
+    assert [r["step"] for r in evals] == [150] and all(evals[0][k] == v for k, v in ev.items())
+    assert np.isfinite(ev["val/mse"]) and np.isfinite(ev["val/mse_shuffled_actions"])
+    # shuffling the actions changes the val predictions (with a fixed DDIM key): equal values
+    # would mean the actions never reach the head (measured difference 6.7e-4)
+    assert abs(ev["val/mse"] - ev["val/mse_shuffled_actions"]) > 1e-5
+    assert list((run_dir / "panels").glob("*.png"))
+
+
+def _val_batch(data, n=4):
+    ds = chunk_dataset(str(data), "val", seed=0, resolution=16, rgb_resolution=16)
+    assert len(ds) >= n
+    return {k: jnp.asarray(np.stack([ds[i][k] for i in range(n)])) for k in MODEL_KEYS}
+
+
+def test_trained_model_uses_actions_history_and_rgb(trained, data):
+    """After training, the prediction and the diffusion loss depend on each input: an input
+    that does not reach the head (e.g. a condition lost on the way) gives exactly zero change
+    and zero gradient. No comparison with persistence: this tiny model does not beat it yet."""
+    cfg, _, run_dir = trained
+    _, state = final_state(run_dir)
+    graphdef, template, rest = nnx.split(build_model(cfg), nnx.Param, ...)
+    bind = ModelBinder(graphdef, template, rest)
+    init, ema = nnx.to_pure_dict(template), state["ema"]
+    batch = _val_batch(data)
+    predict = jax.jit(lambda p, b: bind(p).predict(b, jax.random.key(0), 2))
+    pred = np.asarray(predict(ema, batch))
+    fut = np.asarray(batch["tactile_future"])
+    # training improved the predictions (measured val MSE 0.044, untrained 0.18)
+    mse, mse_init = (np.mean((x - fut) ** 2) for x in (pred, np.asarray(predict(init, batch))))
+    assert mse < 0.6 * mse_init, (mse, mse_init)
+    # another sample's input, same DDIM noise: measured mean |change| 0.016 (actions),
+    # 0.024 (history), 0.0019 (rgb); an input that is not used changes nothing
+    for key, margin in (("actions", 1e-3), ("tactile_history", 1e-3), ("rgb", 1e-4)):
+        other = np.asarray(predict(ema, dict(batch, **{key: jnp.roll(batch[key], 1, axis=0)})))
+        change = np.mean(np.abs(other - pred))
+        assert change > margin, f"another sample's {key} changes the prediction by {change:.2e}"
+
+    # gradient of the diffusion loss (the head's own loss) with respect to each input
+    # (measured norms: actions 4.8e-4, history 6.2e-3, rgb 2.0e-4)
+    def diffusion(inputs):
+        return bind(ema).loss(dict(batch, **inputs), jax.random.key(3))[1]["diffusion"]
+
+    keys = ("actions", "tactile_history", "rgb")
+    grads = jax.jit(jax.grad(diffusion))({k: batch[k] for k in keys})
+    for key in keys:
+        norm = float(optax.global_norm(grads[key]))
+        assert norm > 2e-5, f"|d diffusion / d {key}| = {norm:.2e}"
 
 
 def test_resume_continues_exactly(data, tmp_path):
-    """6 steps in one go == 3 steps, stop, resume, 3 steps (losses and final parameters)."""
+    """6 steps in one go == 3 steps, stop, resume, 3 steps: the train losses, the eval row, and
+    the final parameters, EMA, optimizer state, step and RNG."""
     run(make_cfg(data, tmp_path / "a"), progress=False)
     run(make_cfg(data, tmp_path / "b"), progress=False, stop_at=3)
-    assert final_params(tmp_path / "b")[0] == 3
+    assert final_state(tmp_path / "b")[0] == 3
     run(make_cfg(data, tmp_path / "b"), progress=False)
     la = [(r["step"], r["train/loss"]) for r in rows(tmp_path / "a") if "train/loss" in r]
     lb = [(r["step"], r["train/loss"]) for r in rows(tmp_path / "b") if "train/loss" in r]
     assert [s for s, _ in la] == [1, 2, 3, 4, 5, 6] == [s for s, _ in lb]
     np.testing.assert_allclose([v for _, v in la], [v for _, v in lb], rtol=1e-6)
-    sa, pa = final_params(tmp_path / "a")
-    sb, pb = final_params(tmp_path / "b")
-    assert sa == sb == 6
-    for x, y in zip(jax.tree.leaves(pa), jax.tree.leaves(pb), strict=True):
-        np.testing.assert_allclose(x, y, rtol=1e-6, atol=1e-7)
+    # the eval at the end uses the EMA weights: it only matches if the EMA was restored
+    ea = [r for r in rows(tmp_path / "a") if "val/mse" in r]
+    eb = [r for r in rows(tmp_path / "b") if "val/mse" in r]
+    assert [r["step"] for r in ea] == [6] == [r["step"] for r in eb]
+    for key in ("val/mse", "val/mse_shuffled_actions"):
+        np.testing.assert_allclose(ea[0][key], eb[0][key], rtol=1e-6, err_msg=key)
+    sa, a = final_state(tmp_path / "a")
+    sb, b = final_state(tmp_path / "b")
+    assert sa == sb == 6 and int(a["step"]) == int(b["step"]) == 6
+    np.testing.assert_array_equal(a["rng"], b["rng"])
+    for part in ("params", "ema", "opt_state"):
+        xs, ys = jax.tree.leaves(a[part]), jax.tree.leaves(b[part])
+        assert len(xs) == len(ys) > 0, part
+        for x, y in zip(xs, ys, strict=True):
+            np.testing.assert_allclose(x, y, rtol=1e-6, atol=1e-7, err_msg=part)
+    # not vacuous: the EMA lags the parameters, and Adam's moments have moved
+    ema, params = jax.tree.leaves(a["ema"]), jax.tree.leaves(a["params"])
+    assert not all(np.allclose(x, y) for x, y in zip(ema, params, strict=True))
+    assert float(optax.global_norm(a["opt_state"])) > 0
 
 
 def test_one_step_on_four_devices_equals_one_device(data, tmp_path):

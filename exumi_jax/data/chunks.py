@@ -11,8 +11,11 @@ A chunk is a window of 8 tactile steps of one episode, ``stride`` camera frames 
             absolute gripper width (1)
 
 Randomness is a pure function of ``(seed, epoch, index)``, never of a worker's RNG, so the
-same sample comes out whatever the number of workers. Rejection sampling draws candidate
-chunks until one has an active frame, bounded by ``max_draws``.
+same sample comes out whatever the number of workers. Rejection sampling draws a candidate
+chunk and its history frames and accepts them when one of the 8 frames *returned* (the drawn
+history, the current frame, the future) is active; it redraws otherwise, bounded by
+``max_draws``. The acceptance rate of that rule is computed exactly (the probability that the
+random history draw meets an active frame, averaged over candidates).
 """
 
 from __future__ import annotations
@@ -21,15 +24,25 @@ import logging
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.special import comb
 
 from exumi_jax import geometry
 
-__all__ = ["ChunkConfig", "ChunkIndex", "NoActiveChunksError", "relative_actions", "split_episodes"]
+__all__ = [
+    "ChunkConfig",
+    "ChunkIndex",
+    "NoActiveChunksError",
+    "relative_actions",
+    "chunk_actions",
+    "split_episodes",
+    "LOWDIM",
+]
 
 log = logging.getLogger(__name__)
 
 WINDOW = 8
 HISTORY = 4
+LOWDIM = ("robot0_eef_pos", "robot0_eef_rot_axis_angle", "robot0_gripper_width")
 
 
 class NoActiveChunksError(RuntimeError):
@@ -102,6 +115,20 @@ def relative_actions(
     ).astype(np.float32)
 
 
+def chunk_actions(
+    lowdim: dict[str, np.ndarray], e0: int, start: int, cfg: ChunkConfig
+) -> np.ndarray:
+    """Relative actions ``(A, 10)`` of the chunk starting at episode frame ``start``.
+
+    ``lowdim`` holds the whole dataset's pose and width arrays (:data:`LOWDIM`); ``e0`` is the
+    episode's first global frame. The current frame is the last history step,
+    ``start + 3 * tactile_stride``.
+    """
+    steps = e0 + start + np.arange(cfg.num_actions) * cfg.action_stride
+    current = (HISTORY - 1) * cfg.tactile_stride // cfg.action_stride
+    return relative_actions(*(lowdim[k][steps] for k in LOWDIM), current=current)
+
+
 class ChunkIndex:
     """Candidate chunk starts of a set of episodes and their activity.
 
@@ -141,11 +168,28 @@ class ChunkIndex:
             )
         self.episode = np.concatenate(starts_ep) if starts_ep else np.zeros(0, np.int64)
         self.start = np.concatenate(starts_fr) if starts_fr else np.zeros(0, np.int64)
-        offsets = np.concatenate([[0], ends[:-1]]).astype(np.int64)
-        # a chunk is active when any of its 8 tactile frames is active
-        g0 = offsets[self.episode] + self.start
-        steps = g0[:, None] + cfg.tactile_stride * np.arange(WINDOW)[None, :]
-        self.active = active[steps].any(axis=1) if len(g0) else np.zeros(0, bool)
+        self._active_frames = np.asarray(active, bool)
+        self._offsets = np.concatenate([[0], ends[:-1]]).astype(np.int64)
+        self.p_accept = self._acceptance(self._offsets[self.episode] + self.start)
+        # a candidate can be accepted when some history draw meets an active frame
+        self.active = self.p_accept > 0
+
+    def _acceptance(self, g0: np.ndarray) -> np.ndarray:
+        """Per candidate (first global frame ``g0``): the probability that the frames returned
+        (3 random earlier history frames, the current frame, the 4 future frames) hold an
+        active one. The current and future frames are fixed; the earlier ones are drawn from
+        the ``3 * stride`` frames before the current one."""
+        if len(g0) == 0:
+            return np.zeros(0, np.float64)
+        s = self.cfg.tactile_stride
+        fixed = g0[:, None] + s * np.arange(HISTORY - 1, WINDOW)[None, :]
+        fixed_active = self._active_frames[fixed].any(axis=1)
+        cum = np.concatenate([[0], np.cumsum(self._active_frames, dtype=np.int64)])
+        pool = (HISTORY - 1) * s
+        inactive = pool - (cum[g0 + pool] - cum[g0])
+        draws = HISTORY - 1
+        p_miss = comb(inactive, draws) / comb(pool, draws)
+        return np.where(fixed_active, 1.0, 1.0 - p_miss)
 
     def __len__(self) -> int:
         return len(self.start)
@@ -156,10 +200,15 @@ class ChunkIndex:
 
     @property
     def acceptance_rate(self) -> float:
-        """Share of candidates rejection sampling accepts (1.0 when rejection is off)."""
+        """Share of draws rejection sampling accepts (1.0 when rejection is off): the mean over
+        candidates of the chance that the drawn frames hold an active one."""
         if not self.cfg.reject_inactive:
             return 1.0
-        return self.num_active / max(len(self), 1)
+        return float(self.p_accept.mean()) if len(self) else 0.0
+
+    def returned_active(self, episode: int, frames: np.ndarray) -> bool:
+        """Whether any of the episode frames ``frames`` is active."""
+        return bool(self._active_frames[self._offsets[episode] + np.asarray(frames)].any())
 
     def check_sampleable(self, where: str) -> None:
         if len(self) == 0:
@@ -173,15 +222,32 @@ class ChunkIndex:
                 "rejection sampling cannot succeed. Lower the thresholds or set reject_inactive=false."
             )
 
-    def draw(self, rng: np.random.Generator) -> tuple[int, int, int]:
-        """``(episode, start, draws)``: a uniformly drawn candidate, redrawn while inactive."""
+    def draw(self, rng: np.random.Generator) -> tuple[int, int, np.ndarray, int]:
+        """``(episode, start, frames, draws)``: a uniformly drawn candidate and its frame indices
+        (:meth:`history_and_future`), redrawn until one of the returned frames is active."""
         for k in range(1, self.cfg.max_draws + 1):
             j = int(rng.integers(len(self)))
-            if not self.cfg.reject_inactive or self.active[j]:
-                return int(self.episode[j]), int(self.start[j]), k
+            e, st = int(self.episode[j]), int(self.start[j])
+            if self.cfg.reject_inactive and not self.active[j]:
+                continue  # no history draw can make it active
+            frames = self.history_and_future(st, rng)
+            if not self.cfg.reject_inactive or self.returned_active(e, frames):
+                return e, st, frames, k
         raise NoActiveChunksError(
             f"no active chunk in {self.cfg.max_draws} draws (acceptance rate {self.acceptance_rate:.2%}); "
             "raise max_draws or lower the activity thresholds"
+        )
+
+    def frames_for(self, episode: int, start: int, rng: np.random.Generator) -> np.ndarray:
+        """Frame indices of the given chunk, history redrawn until a returned frame is active
+        (a fixed validation chunk); bounded by ``max_draws``."""
+        for _ in range(self.cfg.max_draws):
+            frames = self.history_and_future(start, rng)
+            if not self.cfg.reject_inactive or self.returned_active(episode, frames):
+                return frames
+        raise NoActiveChunksError(
+            f"episode {episode}, chunk at frame {start}: no active frame in {self.cfg.max_draws} "
+            "history draws"
         )
 
     def history_and_future(self, start: int, rng: np.random.Generator) -> np.ndarray:

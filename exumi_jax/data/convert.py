@@ -18,7 +18,6 @@ Both directions stream one episode at a time (memory bounded by the largest epis
 from __future__ import annotations
 
 import os
-import shutil
 from pathlib import Path
 
 import numpy as np
@@ -27,7 +26,7 @@ from imagecodecs.numcodecs import Jpegxl
 from tqdm.auto import tqdm
 
 from exumi_jax.data.schema import EPISODE_KEYS, IMAGE_KEYS
-from exumi_jax.data.store import create_dataset, open_dataset
+from exumi_jax.data.store import WRITER, create_dataset, open_dataset, staged_output
 
 __all__ = ["detect_tactile_order", "import_dataset", "export_umi", "ORDERS", "ConvertError"]
 
@@ -103,7 +102,13 @@ def import_dataset(
     if has_tactile:
         attrs["tactile"] = {**(ds.attrs.get("tactile") or {}), "representation": ORDERS["exumi"]}
         attrs["tactile_source_channel_order"] = ORDERS[order]
-    store = create_dataset(out, attrs=attrs, overwrite=overwrite)
+    with staged_output(out, overwrite=overwrite, sources=[src]) as tmp:
+        return _copy_episodes(
+            ds, create_dataset(tmp, attrs=attrs), order, fps, progress, conversions, missing
+        )
+
+
+def _copy_episodes(ds, store, order, fps, progress, conversions, missing) -> dict:
     for i in tqdm(range(ds.num_episodes), desc="import", unit="episode", disable=not progress):
         ep = ds.episode(i)
         if order == "reference":
@@ -149,14 +154,15 @@ def export_umi(
     """
     ds = open_dataset(src)
     out = Path(out)
-    if out.exists():
-        if not overwrite:
-            raise FileExistsError(f"{out} exists; pass overwrite=true to replace it")
-        shutil.rmtree(out) if out.is_dir() else out.unlink()
+    with staged_output(out, overwrite=overwrite, sources=[src]) as tmp:
+        return _write_umi(ds, src, out, tmp, compression_level, lossless, progress)
+
+
+def _write_umi(ds, src, out: Path, tmp: Path, compression_level, lossless, progress) -> dict:
     zstore = (
-        zarr.storage.ZipStore(str(out), mode="w")
+        zarr.storage.ZipStore(str(tmp), mode="w")
         if out.name.endswith(".zip")
-        else zarr.storage.DirectoryStore(str(out))
+        else zarr.storage.DirectoryStore(str(tmp))
     )
     root = zarr.group(store=zstore, overwrite=True)
     data, meta = root.create_group("data"), root.create_group("meta")
@@ -191,6 +197,7 @@ def export_umi(
         "exported_from": str(src),
         "tactile_channel_order": ORDERS["reference"],
         "fps": ds.attrs.get("fps"),
+        "written_by": WRITER,  # lets a later overwrite=true replace this export
     })  # fmt: skip
     if hasattr(zstore, "close"):
         zstore.close()

@@ -15,13 +15,14 @@ import shutil
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+from exumi_jax.data.stats import cache_root
 from exumi_jax.data.synthetic import GENERATOR_VERSION, SyntheticConfig, generate_dataset
 
 __all__ = ["DataConfig", "resolve_dataset", "default_cache_dir"]
 
 
 def default_cache_dir() -> str:
-    return os.environ.get("EXUMI_CACHE", str(Path.home() / ".cache" / "exumi_jax"))
+    return str(cache_root())
 
 
 @dataclass

@@ -28,7 +28,8 @@ import cv2
 import numpy as np
 from tqdm.auto import tqdm
 
-from exumi_jax.data.video_meta import VideoError, iter_frames, mp4_creation_time
+from exumi_jax.data.video_meta import NoStartTime, VideoError, iter_frames
+from exumi_jax.data.video_meta import video_start as resolve_video_start
 
 __all__ = [
     "LatencyError",
@@ -64,6 +65,7 @@ class MarkerTrack:
     units: str
     fps: float
     video_start: float  # unix s of the first frame's presentation time 0
+    video_start_source: str = "given"  # or "timecode" / "creation_time" (video_meta.video_start)
 
 
 @dataclass
@@ -128,13 +130,16 @@ def track_marker(
     progress: bool = True,
 ) -> MarkerTrack:
     """Detect the marker in every frame of ``video``. ``marker_id=None`` takes the id seen most
-    often. ``video_start`` (unix s) defaults to the MP4 creation time (UTC, tz-safe)."""
+    often. ``video_start`` (unix s) defaults to :func:`video_meta.video_start`: the GoPro
+    timecode (frame-accurate) when the file has one, else the MP4 creation time (UTC, 1 s)."""
+    source = "given"
     if video_start is None:
-        video_start = mp4_creation_time(video)
-        if video_start is None:
+        try:
+            video_start, source = resolve_video_start(video)
+        except NoStartTime as err:
             raise LatencyError(
                 f"{video}: no creation time in the container; pass video_start=UNIX_SECONDS"
-            )
+            ) from err
     if not hasattr(cv2.aruco, dictionary):
         raise LatencyError(f"unknown ArUco dictionary {dictionary!r}")
     det = cv2.aruco.ArucoDetector(
@@ -170,8 +175,9 @@ def track_marker(
     x = np.array([_marker_x(c, marker_size, intr) for _, c in hits], np.float64)
     keep = np.isfinite(x)
     return MarkerTrack(
-        times[keep], x[keep], frames, marker_id, "m" if intr else "px", fps or math.nan, video_start
-    )
+        times[keep], x[keep], frames, marker_id, "m" if intr else "px", fps or math.nan,
+        video_start, source,
+    )  # fmt: skip
 
 
 def _zscore(v: np.ndarray) -> np.ndarray:
@@ -363,6 +369,7 @@ def calibrate_latency(
         "axis": axis,
         "video": str(video),
         "video_start": track.video_start,
+        "video_start_source": track.video_start_source,
         "search_range_s": list(fit.search_range),
         "evaluations": fit.evaluations,
         "overlap_samples": fit.overlap,

@@ -1,11 +1,15 @@
 """grain pipeline of TPP chunks: deterministic, resumable, sharded, with rejection sampling.
 
-    ds = chunk_dataset(path, split="train", seed=0)        # unbatched samples, one epoch
-    loader = make_loader(path, batch_size=16, seed=0, num_workers=2)
+    source = ChunkSource(path, PipelineConfig(resolution=64), seed=0)  # opened once
+    source.info("train")                  # candidates, active chunks, acceptance rate
+    ds = source.dataset("train")          # unbatched samples, one epoch
+    loader = source.loader("train", batch_size=16, num_workers=2)
     it = iter(loader); batch = next(it); state = it.get_state()   # -> the training checkpoint
 
-Sample ``i`` of epoch ``e`` is a pure function of ``(seed, e, i)``: chunk choice (with
-rejection of chunks whose 8 tactile frames are all inactive), history draws and augmentation.
+``chunk_dataset``, ``make_loader`` and ``pipeline_info`` are one-call shorthands that build a
+``ChunkSource`` each. Sample ``i`` of epoch ``e`` is a pure function of ``(seed, e, i)``: chunk
+choice (with rejection of chunks none of whose returned frames is active), history draws and
+augmentation.
 That makes the output independent of the number of workers, lets each JAX process read a
 disjoint slice of the sample indices, and makes a restored iterator continue exactly.
 
@@ -26,23 +30,36 @@ from __future__ import annotations
 
 import logging
 import os
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from typing import Any
 
 import cv2
 import grain
 import numpy as np
 
-from exumi_jax.data.activity import frame_activity
-from exumi_jax.data.chunks import HISTORY, ChunkConfig, ChunkIndex, relative_actions, split_episodes
-from exumi_jax.data.normalization import ActionNormalizer
-from exumi_jax.data.store import open_dataset
+from exumi_jax.data.chunks import (
+    HISTORY,
+    LOWDIM,
+    ChunkConfig,
+    ChunkIndex,
+    NoActiveChunksError,
+    chunk_actions,
+    split_episodes,
+)
+from exumi_jax.data.stats import ActionNormalizer, StatsCache, action_stats, frame_activity
+from exumi_jax.data.store import DatasetStore, open_dataset
 
-__all__ = ["PipelineConfig", "ChunkSampler", "chunk_dataset", "make_loader", "pipeline_info"]
+__all__ = [
+    "PipelineConfig",
+    "ChunkSource",
+    "ChunkSampler",
+    "chunk_dataset",
+    "make_loader",
+    "pipeline_info",
+    "chunk_actions",
+]
 
 log = logging.getLogger(__name__)
-STATS_SAMPLES = 512
-LOWDIM = ("robot0_eef_pos", "robot0_eef_rot_axis_angle", "robot0_gripper_width")
 
 
 @dataclass
@@ -97,7 +114,8 @@ def _colour_jitter(rgb: np.ndarray, rng: np.random.Generator, amount: float) -> 
 class ChunkSampler:
     """grain ``map_with_index`` transform: global sample index -> sample dict.
 
-    Picklable: worker processes reopen the store lazily from its path.
+    Picklable: worker processes reopen the store lazily from its path (without re-listing its
+    chunks: the source checked them when it opened the store).
     """
 
     def __init__(
@@ -125,9 +143,8 @@ class ChunkSampler:
         # grain calls this from several threads: publish the store only once its low-dim arrays
         # are loaded, or a second thread sees ``_ds`` set and ``_lowdim`` still None (a CI race)
         if self._ds is None:
-            ds = open_dataset(self.path)
-            n = ds.num_frames
-            self._lowdim = {k: ds.array(k)[:n] for k in LOWDIM}
+            ds = open_dataset(self.path, check_chunks=False)
+            self._lowdim = ds.lowdim(LOWDIM)  # NaN / inf: an error naming key, episode, frame
             self._ds = ds
         return self._ds
 
@@ -141,10 +158,9 @@ class ChunkSampler:
         rng = self.rng(global_index)
         if self.fixed is not None:
             episode, start = self.fixed[int(global_index) % len(self.fixed)]
-            draws = 1
+            frames, draws = self.index.frames_for(episode, start, rng), 1
         else:
-            episode, start, draws = self.index.draw(rng)
-        frames = self.index.history_and_future(start, rng)
+            episode, start, frames, draws = self.index.draw(rng)
         cfg = self.cfg
         current = int(frames[HISTORY - 1])
         tac = ds.take(episode, frames, keys=["tactile_combined"])["tactile_combined"]
@@ -171,102 +187,149 @@ class ChunkSampler:
         }
 
 
-def chunk_actions(
-    lowdim: dict[str, np.ndarray], e0: int, start: int, cfg: ChunkConfig
-) -> np.ndarray:
-    """Relative actions ``(A, 10)`` of the chunk starting at episode frame ``start``.
+class ChunkSource:
+    """The TPP chunks of one dataset under one config and seed, built once.
 
-    ``lowdim`` holds the whole dataset's pose and width arrays; ``e0`` is the episode's first
-    global frame. The current frame is the last history step, ``start + 3 * tactile_stride``.
+    Opens the store once (validating it), computes (or reuses from the cache) the tactile
+    activity and the train-split action statistics once, and builds each split's chunk index
+    once; :meth:`info`, :meth:`dataset` and :meth:`loader` share them. The dataset is only ever
+    read.
     """
-    steps = e0 + start + np.arange(cfg.num_actions) * cfg.action_stride
-    current = (HISTORY - 1) * cfg.tactile_stride // cfg.action_stride
-    return relative_actions(*(lowdim[k][steps] for k in LOWDIM), current=current)
 
+    def __init__(
+        self,
+        path: str | os.PathLike,
+        cfg: PipelineConfig | None = None,
+        seed: int = 0,
+        cache_dir: str | os.PathLike | None = None,
+    ):
+        self.path = str(path)
+        self.cfg = cfg or PipelineConfig()
+        self.seed = seed
+        self.store: DatasetStore = open_dataset(self.path)
+        missing = [
+            k for k in ("tactile_combined", "camera0_rgb", *LOWDIM) if k not in self.store.keys
+        ]
+        if missing:
+            raise KeyError(f"{self.path}: dataset lacks {missing} needed for TPP chunks")
+        self.cache = StatsCache(self.store, cache_dir)
+        shares = frame_activity(self.store, self.cfg.pixel_threshold, cache=self.cache)
+        self.active = (shares > self.cfg.share_threshold).any(axis=1)
+        self.splits = split_episodes(self.store.num_episodes, seed, self.cfg.val_every)
+        self.normalizer = (
+            action_stats(self.store, seed, self.cfg, cache=self.cache)
+            if self.cfg.normalize_actions
+            else ActionNormalizer.identity()
+        )
+        self._samplers: dict[str, ChunkSampler] = {}
 
-def _build(path: str | os.PathLike, split: str, seed: int, cfg: PipelineConfig) -> ChunkSampler:
-    path = str(path)
-    if split not in ("train", "val"):
-        raise ValueError(f"split must be 'train' or 'val', got {split!r}")
-    ds = open_dataset(path)
-    missing = [k for k in ("tactile_combined", "camera0_rgb", *LOWDIM) if k not in ds.keys]
-    if missing:
-        raise KeyError(f"{path}: dataset lacks {missing} needed for TPP chunks")
-    shares = frame_activity(ds, cfg.pixel_threshold)
-    active = (shares > cfg.share_threshold).any(axis=1)
-    episodes = split_episodes(ds.num_episodes, seed, cfg.val_every)[split]
-    index = ChunkIndex(ds.episode_lengths, episodes, active, ds.episode_ends, cfg)
-    index.check_sampleable(f"{path} ({split} split, {len(episodes)} episodes)")
-    normalizer = (
-        _action_stats(ds, path, seed, cfg) if cfg.normalize_actions else ActionNormalizer.identity()
-    )
-    if split == "val":
-        fixed = index.fixed_chunks()
-        return ChunkSampler(path, index, cfg, seed, split, normalizer, len(fixed), fixed)
-    epoch_len = cfg.samples_per_epoch or len(index)
-    return ChunkSampler(path, index, cfg, seed, split, normalizer, epoch_len)
+    def has_split(self, split: str) -> bool:
+        """Whether ``split`` has any episode (a one-episode dataset has no validation split)."""
+        self._check_split(split)
+        return len(self.splits[split]) > 0
 
+    @staticmethod
+    def _check_split(split: str) -> None:
+        if split not in ("train", "val"):
+            raise ValueError(f"split must be 'train' or 'val', got {split!r}")
 
-def _action_stats(ds, path: str, seed: int, cfg: PipelineConfig) -> ActionNormalizer:
-    """Train-split action statistics: from the dataset attrs, or computed once and saved there."""
-    key = f"seed{seed}_ts{cfg.tactile_stride}_as{cfg.action_stride}_val{cfg.val_every}"
-    cached = ds.attrs.get("action_stats", {}).get(key)
-    if cached is not None:
-        return ActionNormalizer.from_dict(cached)
-    train = split_episodes(ds.num_episodes, seed, cfg.val_every)["train"]
-    stats_cfg = PipelineConfig(**{**asdict(cfg), "reject_inactive": False})
-    index = ChunkIndex(
-        ds.episode_lengths, train, np.ones(ds.num_frames, bool), ds.episode_ends, stats_cfg
-    )
-    if len(index) == 0:
-        return ActionNormalizer.identity()
-    rng = np.random.default_rng([seed, 0xA5])
-    picks = rng.choice(len(index), size=min(STATS_SAMPLES, len(index)), replace=False)
-    n = ds.num_frames
-    low = {k: ds.array(k)[:n] for k in LOWDIM}
-    acts = []
-    for j in picks:
-        e, st = int(index.episode[j]), int(index.start[j])
-        acts.append(chunk_actions(low, ds.episode_bounds(e)[0], st, cfg))
-    normalizer = ActionNormalizer.fit(np.stack(acts))
-    try:
-        writer = open_dataset(path, mode="a")
-        stats = dict(writer.attrs.get("action_stats", {}))
-        stats[key] = normalizer.to_dict()
-        writer.set_attrs(action_stats=stats)
-    except Exception as err:  # read-only store: keep the statistics in memory
-        log.info("%s: action statistics not saved (%s)", path, err)
-    return normalizer
+    def sampler(self, split: str) -> ChunkSampler:
+        """The split's sampler (its chunk index built on first use)."""
+        self._check_split(split)
+        if split not in self._samplers:
+            episodes = self.splits[split]
+            where = f"{self.path} ({split} split, {len(episodes)} episodes)"
+            if len(episodes) == 0:
+                raise NoActiveChunksError(
+                    f"{where}: the split is empty ({self.store.num_episodes} episode(s) in the "
+                    f"dataset, one in {self.cfg.val_every} goes to validation)"
+                )
+            ds, cfg = self.store, self.cfg
+            index = ChunkIndex(ds.episode_lengths, episodes, self.active, ds.episode_ends, cfg)
+            index.check_sampleable(where)
+            args = (self.path, index, cfg, self.seed, split, self.normalizer)
+            if split == "val":
+                fixed = index.fixed_chunks()
+                self._samplers[split] = ChunkSampler(*args, len(fixed), fixed)
+            else:
+                self._samplers[split] = ChunkSampler(*args, cfg.samples_per_epoch or len(index))
+        return self._samplers[split]
+
+    def info(self, split: str = "train") -> dict:
+        """What the pipeline sees: candidates, active chunks, acceptance rate, skipped episodes."""
+        sampler = self.sampler(split)
+        idx = sampler.index
+        return {
+            "split": split,
+            "episodes": len(self.splits[split]),
+            "candidates": len(idx),
+            "active_chunks": idx.num_active,
+            "acceptance_rate": idx.acceptance_rate,
+            "skipped_episodes": list(idx.skipped),
+            "samples_per_epoch": sampler.epoch_len,
+            "action_stats": self.normalizer.to_dict(),
+        }
+
+    def dataset(self, split: str = "train") -> grain.MapDataset:
+        """Unbatched samples of one epoch (train) or the fixed validation chunks (val)."""
+        sampler = self.sampler(split)
+        return grain.MapDataset.range(sampler.epoch_len).map_with_index(sampler)
+
+    def loader(
+        self,
+        split: str,
+        batch_size: int,
+        num_workers: int = 0,
+        num_epochs: int | None = None,
+        shard_index: int | None = None,
+        shard_count: int | None = None,
+        prefetch_buffer: int = 4,
+    ) -> grain.IterDataset:
+        """Batched loader (drop remainder): an ``IterDataset`` with a checkpointable iterator.
+
+        Train repeats forever by default (``num_epochs=None``); val runs once over its fixed
+        chunks. Each JAX process reads a disjoint slice of the sample indices (``shard_index``
+        of ``shard_count``, default ``jax.process_index()`` of ``jax.process_count()``).
+        """
+        if batch_size < 1:
+            raise ValueError("batch_size must be >= 1")
+        sampler = self.sampler(split)
+        if shard_index is None or shard_count is None:
+            import jax
+
+            shard_index, shard_count = jax.process_index(), jax.process_count()
+        if not 0 <= shard_index < shard_count:
+            raise ValueError(f"shard_index {shard_index} not in [0, {shard_count})")
+        epochs = num_epochs if split == "train" else 1
+        ds = grain.MapDataset.range(sampler.epoch_len)
+        ds = ds.repeat(epochs) if epochs != 1 else ds
+        ds = ds.map_with_index(sampler)
+        ds = ds[shard_index::shard_count]
+        ds = ds.batch(batch_size, drop_remainder=True)
+        it = ds.to_iter_dataset(
+            grain.ReadOptions(num_threads=2, prefetch_buffer_size=prefetch_buffer)
+        )
+        if num_workers > 0:
+            it = it.mp_prefetch(
+                grain.MultiprocessingOptions(
+                    num_workers=num_workers, per_worker_buffer_size=prefetch_buffer
+                )
+            )
+        return it
 
 
 def chunk_dataset(
     path: str | os.PathLike, split: str = "train", seed: int = 0, **options: Any
 ) -> grain.MapDataset:
-    """Unbatched TPP samples of one epoch (train) or the fixed validation chunks (val).
-
-    ``options`` are :class:`PipelineConfig` fields. Iterating gives dicts of numpy arrays in a
-    deterministic order for the seed.
-    """
-    cfg = PipelineConfig(**options)
-    sampler = _build(path, split, seed, cfg)
-    return grain.MapDataset.range(sampler.epoch_len).map_with_index(sampler)
+    """Shorthand: ``ChunkSource(path, PipelineConfig(**options), seed).dataset(split)``."""
+    return ChunkSource(path, PipelineConfig(**options), seed).dataset(split)
 
 
 def pipeline_info(
     path: str | os.PathLike, split: str = "train", seed: int = 0, **options: Any
 ) -> dict:
-    """What the pipeline sees: candidates, active chunks, acceptance rate, skipped episodes."""
-    sampler = _build(path, split, seed, PipelineConfig(**options))
-    idx = sampler.index
-    return {
-        "split": split,
-        "candidates": len(idx),
-        "active_chunks": idx.num_active,
-        "acceptance_rate": idx.acceptance_rate,
-        "skipped_episodes": list(idx.skipped),
-        "samples_per_epoch": sampler.epoch_len,
-        "action_stats": sampler.normalizer.to_dict(),
-    }
+    """Shorthand: ``ChunkSource(path, PipelineConfig(**options), seed).info(split)``."""
+    return ChunkSource(path, PipelineConfig(**options), seed).info(split)
 
 
 def make_loader(
@@ -281,33 +344,8 @@ def make_loader(
     prefetch_buffer: int = 4,
     **options: Any,
 ) -> grain.IterDataset:
-    """Batched loader (drop remainder): an ``IterDataset`` whose iterator state is checkpointable.
-
-    Train repeats forever by default (``num_epochs=None``); val runs once over its fixed chunks.
-    Each JAX process reads a disjoint slice of the sample indices (``shard_index`` of
-    ``shard_count``, default ``jax.process_index()`` of ``jax.process_count()``).
-    """
-    if batch_size < 1:
-        raise ValueError("batch_size must be >= 1")
-    cfg = PipelineConfig(**options)
-    sampler = _build(path, split, seed, cfg)
-    if shard_index is None or shard_count is None:
-        import jax
-
-        shard_index, shard_count = jax.process_index(), jax.process_count()
-    if not 0 <= shard_index < shard_count:
-        raise ValueError(f"shard_index {shard_index} not in [0, {shard_count})")
-    epochs = num_epochs if split == "train" else 1
-    ds = grain.MapDataset.range(sampler.epoch_len)
-    ds = ds.repeat(epochs) if epochs != 1 else ds
-    ds = ds.map_with_index(sampler)
-    ds = ds[shard_index::shard_count]
-    ds = ds.batch(batch_size, drop_remainder=True)
-    it = ds.to_iter_dataset(grain.ReadOptions(num_threads=2, prefetch_buffer_size=prefetch_buffer))
-    if num_workers > 0:
-        it = it.mp_prefetch(
-            grain.MultiprocessingOptions(
-                num_workers=num_workers, per_worker_buffer_size=prefetch_buffer
-            )
-        )
-    return it
+    """Shorthand: ``ChunkSource(path, PipelineConfig(**options), seed).loader(split, ...)``."""
+    source = ChunkSource(path, PipelineConfig(**options), seed)
+    return source.loader(
+        split, batch_size, num_workers, num_epochs, shard_index, shard_count, prefetch_buffer
+    )

@@ -1,13 +1,16 @@
 """Raw session -> episodes -> dataset, with a data-usability report.
 
-For each demo video of a session (DESIGN.md raw layout): frame times from the container start
-(UTC) plus presentation timestamps; every board-clock stream is moved onto the camera clock
-with the session's latency (``t_cam = t_board - latency_s``); the controller pose is
-interpolated to each frame (linear position, slerp rotation) and carried to the TCP with the
-controller -> TCP transform; encoder readings become widths through the gripper calibration
-(wrap-safe) and are interpolated; each tactile stream gives the frame nearest in time,
-rectified, cropped and turned into the 3-channel representation against the sensor's
-reference frame; RGB is resized. The episode is appended to the dataset store.
+For each demo video of a session (DESIGN.md raw layout): frame times from the video start
+(:func:`video_meta.video_start`: the GoPro timecode, to the frame, else the MP4 creation
+time, to 1 s; a ``video_starts`` file wins over both) plus presentation timestamps; every
+board-clock stream is moved onto the camera clock with the session's latency
+(``t_cam = t_board - latency_s``); the controller pose is interpolated to each frame (linear
+position, slerp rotation) and carried to the TCP with the controller -> TCP transform;
+encoder readings become widths through the gripper calibration (wrap-safe) and are
+interpolated; each tactile stream gives the frame nearest in time, rectified, cropped and
+turned into the 3-channel representation against the sensor's reference frame; RGB is
+resized. The episode is appended to the dataset store. Where each video's start came from is
+recorded (``video_start_sources`` in the report and the dataset's attrs).
 
 A demo is kept or dropped with a reason (tracking gap, pose jump, missing or gapped stream,
 short video, outside the streams' time range) in ``processed/report.json``; nothing is dropped
@@ -33,7 +36,13 @@ from exumi_jax import geometry
 from exumi_jax.data import tactile
 from exumi_jax.data.latency import LatencyError, calibrate_latency
 from exumi_jax.data.store import create_dataset, open_dataset
-from exumi_jax.data.video_meta import VideoError, iter_frames, mp4_creation_time
+from exumi_jax.data.video_meta import (
+    NoStartTime,
+    VideoError,
+    iter_frames,
+    mp4_creation_time,
+    video_start,
+)
 from exumi_jax.hw.as5600 import GripperCalibration
 from exumi_jax.hw.controller import ControllerTransform
 from exumi_jax.hw.streams import iter_video_chunk, read_npz_stream, read_video_times
@@ -80,8 +89,8 @@ class ProcessConfig:
     marker_id: int | None = None
     axis: str = "x"
     intrinsics: str | None = None
-    # JSON {video file name: unix start s}: sub-second video starts (GoPro timecode, QR sync)
-    # overriding the MP4 header, whose creation time has 1 s resolution
+    # JSON {video file name: unix start s}: video starts (a QR time sync...) that win over
+    # the file's own (its GoPro timecode, else its MP4 creation time, 1 s resolution)
     video_starts: str | None = None
     progress: bool = True
 
@@ -102,6 +111,7 @@ class DemoReport:
     frames: int = 0
     episode: int | None = None
     start: float | None = None
+    start_source: str | None = None  # "timecode", "creation_time" or "video_starts"
     seconds: float = 0.0
     out_of_range_widths: int = 0
 
@@ -152,10 +162,11 @@ def load_latency(
     on ``latency_calibration/*.mp4`` (written to ``processed/latency.json`` + PNG)."""
     if cfg.latency_s is not None:
         return {"latency_s": float(cfg.latency_s), "source": "config"}
+    starts = starts or {}
     cached = root / "processed" / "latency.json"
     if cached.exists():
         doc = json.loads(cached.read_text())
-        return {**doc, "source": str(cached)}
+        return {**doc, "source": str(cached), **_cached_start_note(root, doc, cached, starts)}
     sweeps = sorted((root / "latency_calibration").glob("*.mp4"))
     if not sweeps:
         raise SessionError(
@@ -165,11 +176,41 @@ def load_latency(
         doc = calibrate_latency(
             sweeps[0], pose_t, pose, cached, axis=cfg.axis, marker_id=cfg.marker_id,
             intrinsics=cfg.intrinsics, progress=cfg.progress,
-            video_start=(starts or {}).get(sweeps[0].name),
+            video_start=starts.get(sweeps[0].name),
         )  # fmt: skip
     except (LatencyError, VideoError) as err:
         raise SessionError(f"latency calibration failed: {err}") from err
+    if sweeps[0].name in starts:  # calibrate_latency only saw a number: say where it came from
+        doc["video_start_source"] = "video_starts"
+        cached.write_text(json.dumps(doc, indent=2))
     return {**doc, "source": str(sweeps[0])}
+
+
+def _cached_start_note(root: Path, doc: dict, cached: Path, starts: dict[str, float]) -> dict:
+    """``{"start_note": ...}`` when the cached fit used another sweep start than the sweep has
+    now (a creation-time start, cached before timecodes were read; a changed video_starts
+    file): the latency carries the difference into every demo. Else ``{}``."""
+    name = Path(str(doc.get("video", ""))).name
+    if not name or "video_start" not in doc:
+        return {}
+    if name in starts:
+        now, source = starts[name], "video_starts"
+    else:
+        try:
+            now, source = video_start(root / "latency_calibration" / name)
+        except VideoError:
+            return {}
+    then = float(doc["video_start"])
+    if abs(now - then) <= 1e-3:
+        return {}
+    msg = (
+        f"{cached} was fitted with {name} starting at {then:.3f} "
+        f"({doc.get('video_start_source', 'source not recorded')}), but it now starts at "
+        f"{now:.3f} ({source}): the latency is off by {(now - then) * 1e3:+.0f} ms; delete "
+        f"{cached} to refit"
+    )
+    log.warning(msg)
+    return {"start_note": msg}
 
 
 @dataclass
@@ -284,11 +325,19 @@ def process_demo(
     report: DemoReport,
     starts: dict[str, float] | None = None,
 ) -> dict[str, np.ndarray] | None:
-    """One demo -> an episode dict, or raises DemoDropped. None when already in the dataset."""
+    """One demo -> an episode dict, or raises DemoDropped. None when already in the dataset.
+
+    The video's start is ``starts[video.name]`` when given, else :func:`video_start`'s (its
+    timecode, else its creation time); ``report.start_source`` says which.
+    """
     start = (starts or {}).get(video.name)
-    start = mp4_creation_time(video) if start is None else start
-    if start is None:
-        raise DemoDropped("no creation time in the video container")
+    if start is not None:
+        report.start_source = "video_starts"
+    else:
+        try:
+            start, report.start_source = video_start(video)
+        except NoStartTime as err:
+            raise DemoDropped("no creation time in the video container") from err
     pts, rgb = [], []
     size = (cfg.rgb_resolution, cfg.rgb_resolution)
     try:
@@ -307,6 +356,13 @@ def process_demo(
         raise DemoDropped("video presentation times do not increase")
     if (round(float(t_cam[0]), 6), len(t_cam)) in existing:
         return None
+    if report.start_source == "timecode":
+        # a dataset written before timecodes were read holds it at its creation-time start
+        old = float(mp4_creation_time(video) + pts[0])
+        if (round(old, 6), len(t_cam)) in existing:
+            report.start, report.start_source = old, "creation_time"
+            report.reason = "already in the dataset (stored with its creation-time start)"
+            return None
     tb = t_cam + latency  # the board's clock at each video frame
     q0, q1 = float(tb[0]), float(tb[-1])
 
@@ -418,6 +474,8 @@ def process_session(
         notes.append(f"{cpath} missing: the reference device's controller->TCP transform is used")
     starts = load_video_starts(cfg.video_starts)
     latency = load_latency(root, pose["time"], pose["pose"], cfg, starts)
+    if "start_note" in latency:
+        notes.append(latency["start_note"])
 
     out = Path(out)
     store = (
@@ -435,7 +493,7 @@ def process_session(
                 video, streams, latency["latency_s"], calib, ctrl_tf, cfg, existing, rep, starts
             )
             if ep is None:
-                rep.kept, rep.reason = True, "already in the dataset"
+                rep.kept, rep.reason = True, rep.reason or "already in the dataset"
             else:
                 rep.episode = store.append_episode(ep)
                 rep.kept = True
@@ -443,9 +501,17 @@ def process_session(
         except (DemoDropped, VideoError) as err:
             rep.reason = str(err)
         demos.append(rep)
+    start_sources = _start_sources(demos, latency)
+    _note_mixed_starts(start_sources, notes)
     sources = list(store.attrs.get("sessions", []))
     if str(root) not in sources:
         store.set_attrs(sessions=sources + [str(root)])
+    # provenance: where each stored episode's (and the latency sweep's) start came from
+    dropped = {d.video for d in demos if not d.kept}
+    stored = dict(store.attrs.get("video_start_sources", {}))
+    here = {k: v for k, v in start_sources.items() if k not in dropped}
+    stored[str(root)] = {**stored.get(str(root), {}), **here}
+    store.set_attrs(video_start_sources=stored)
     store.close()
 
     kept = [d for d in demos if d.kept]
@@ -455,6 +521,7 @@ def process_session(
         "dataset": str(out),
         "latency_s": latency["latency_s"],
         "latency_source": latency.get("source"),
+        "video_start_sources": start_sources,
         "demos": [asdict(d) for d in demos],
         "usable_demos": len(kept),
         "total_demos": len(demos),
@@ -470,6 +537,29 @@ def process_session(
     return report
 
 
+def _start_sources(demos: list[DemoReport], latency: dict) -> dict[str, str]:
+    """``{video file name: start source}``: the latency sweep (when a fit is used) and every
+    demo whose start was resolved."""
+    out = {}
+    if latency.get("video_start_source") and latency.get("video"):
+        out[Path(str(latency["video"])).name] = str(latency["video_start_source"])
+    out.update({d.video: d.start_source for d in demos if d.start_source is not None})
+    return out
+
+
+def _note_mixed_starts(start_sources: dict[str, str], notes: list[str]) -> None:
+    """Creation-time starts (1 s) beside sub-second ones: the latency cannot absorb the
+    difference, which varies per video."""
+    coarse = sorted(k for k, v in start_sources.items() if v == "creation_time")
+    if coarse and len(coarse) < len(start_sources):
+        msg = (
+            f"video starts from mixed sources: {', '.join(coarse)} from the MP4 creation time "
+            f"(1 s resolution), the others finer; give their starts in video_starts="
+        )
+        notes.append(msg)
+        log.warning(msg)
+
+
 def format_report(report: dict) -> str:
     """The report as a table (one row per demo) and the usability summary."""
     rows = [f"{'demo':24s} {'kept':5s} {'frames':>6s} {'s':>6s}  reason"]
@@ -483,5 +573,10 @@ def format_report(report: dict) -> str:
         f"({report['usable_share']:.0%}), {report['usable_frames']} / {report['total_frames']} "
         f"frames ({report['usable_frame_share']:.0%}); latency {report['latency_s'] * 1e3:.2f} ms"
     )
+    counts: dict[str, int] = {}
+    for v in report.get("video_start_sources", {}).values():
+        counts[v] = counts.get(v, 0) + 1
+    if counts:
+        rows.append("video starts: " + ", ".join(f"{n} {k}" for k, n in sorted(counts.items())))
     rows += [f"note: {n}" for n in report["notes"]]
     return "\n".join(rows)

@@ -17,14 +17,27 @@ speed (see ``benchmarks/store_read.py``).
 
 Reading also accepts ``.zarr.zip`` files (``zarr.ZipStore``) and stores written by other
 tools, including JPEG-XL-compressed images (the ``imagecodecs`` codecs are registered here).
+
+Opening checks what is cheap to check (every chunk file of every committed frame present,
+``episode_ends`` consistent, per-frame shapes and dtypes of the schema keys); reading checks
+values: a chunk that goes missing after the open is an error naming the array and the chunk
+(zarr itself would return zeros), and a NaN or inf in a float array is an error naming the key,
+episode and frame. ``experiments.check_dataset`` reads everything.
+
+Replacing a dataset (``overwrite=true`` of the CLIs) goes through :func:`staged_output`: the
+new dataset is written to a temporary sibling and renamed into place, and only a dataset this
+code wrote (a marker in its attributes) is ever replaced.
 """
 
 from __future__ import annotations
 
+import contextlib
+import itertools
 import json
 import logging
 import os
-from collections.abc import Iterable, Sequence
+import shutil
+from collections.abc import Iterable, Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -32,14 +45,26 @@ import numcodecs
 import numpy as np
 import zarr
 
-from exumi_jax.data.schema import IMAGE_KEYS, validate_episode
+from exumi_jax.data.schema import EPISODE_KEYS, IMAGE_KEYS, validate_episode
 
-__all__ = ["DatasetStore", "StoreError", "open_dataset", "create_dataset", "FORMAT_VERSION"]
+__all__ = [
+    "DatasetStore",
+    "StoreError",
+    "MissingChunkError",
+    "NonFiniteValueError",
+    "open_dataset",
+    "create_dataset",
+    "staged_output",
+    "is_our_dataset",
+    "FORMAT_VERSION",
+    "WRITER",
+]
 
 log = logging.getLogger(__name__)
 
 FORMAT_VERSION = 1
 LOWDIM_CHUNK = 4096
+WRITER = "exumi_jax"  # attrs["written_by"] of every store this code writes (and may replace)
 
 try:  # JPEG-XL and friends, as used by UMI datasets. Optional at import, required to decode.
     from imagecodecs.numcodecs import register_codecs as _register_imagecodecs
@@ -53,8 +78,59 @@ class StoreError(RuntimeError):
     """The dataset store is missing, truncated or inconsistent; the message names the path."""
 
 
+class MissingChunkError(StoreError):
+    """A chunk file of a committed frame is missing (an incomplete copy, a deleted file)."""
+
+
+class NonFiniteValueError(StoreError):
+    """A float array holds NaN or inf; the message names the key, episode and frame."""
+
+
+class _StrictChunks:
+    """Store mixin: a chunk that zarr asks for and the store lacks is an error, not zeros.
+
+    zarr v2 reads chunks through ``getitems`` and fills absent ones with the fill value; for a
+    replay buffer every committed frame has its chunk, so an absent one means lost data.
+    """
+
+    label = ""
+
+    def getitems(self, keys, *, contexts):
+        got = super().getitems(keys, contexts=contexts)
+        missing = [k for k in keys if k not in got]
+        if missing:
+            array, _, chunk = missing[0].rpartition("/")
+            raise MissingChunkError(
+                f"{self.label}: {array} chunk {chunk!r} is missing"
+                + (f" (and {len(missing) - 1} more in this read)" if len(missing) > 1 else "")
+                + "; the dataset is incomplete (a partial copy or a deleted file)"
+            )
+        return got
+
+
+class _DirectoryStore(_StrictChunks, zarr.storage.DirectoryStore):
+    pass
+
+
+class _ZipStore(_StrictChunks, zarr.storage.ZipStore):
+    pass
+
+
 def default_compressor() -> numcodecs.abc.Codec:
     return numcodecs.Blosc(cname="lz4", clevel=5, shuffle=numcodecs.Blosc.NOSHUFFLE)
+
+
+def _matches(spec: Any, arr: zarr.Array) -> bool:
+    """Per-frame shape and dtype of a stored schema key (UMI writes some floats as float64)."""
+    shape = arr.shape[1:]
+    same_kind = arr.dtype == spec.dtype or (
+        np.issubdtype(arr.dtype, np.floating) and np.issubdtype(spec.dtype, np.floating)
+    )
+    return (
+        same_kind
+        and len(shape) == len(spec.frame_shape)
+        and all(s is None or s == d for s, d in zip(spec.frame_shape, shape, strict=True))
+    )
 
 
 def _jsonable(value: Any) -> Any:
@@ -72,7 +148,13 @@ class DatasetStore:
     """
 
     def __init__(
-        self, root: zarr.Group, path: Path, store: Any, writable: bool, compressor: Any = None
+        self,
+        root: zarr.Group,
+        path: Path,
+        store: Any,
+        writable: bool,
+        compressor: Any = None,
+        check_chunks: bool = True,
     ):
         self._compressor = compressor or default_compressor()
         self._root = root
@@ -91,12 +173,74 @@ class DatasetStore:
         # Cache array handles: opening a zarr array re-reads its metadata.
         self._arrays = {k: self._data[k] for k in self._data.array_keys()}
         committed = int(self._ends[-1]) if len(self._ends) else 0
+        if len(self._ends) and int(self._ends[0]) == 0:
+            raise StoreError(f"{path}: meta/episode_ends starts with an empty episode")
         for key, arr in self._arrays.items():
             if arr.shape[0] < committed:
                 raise StoreError(
                     f"{path}: data/{key} has {arr.shape[0]} frames but meta/episode_ends "
                     f"commits {committed}: the store is truncated"
                 )
+            spec = EPISODE_KEYS.get(key)
+            if spec is not None and not _matches(spec, arr):
+                raise StoreError(
+                    f"{path}: data/{key} is {arr.dtype}{list(arr.shape[1:])} per frame; the "
+                    f"schema wants {spec.dtype}{['*' if d is None else d for d in spec.frame_shape]}"
+                )
+        if check_chunks:
+            for key, arr in self._arrays.items():
+                self._check_chunks(key, arr, committed)
+
+    def _check_chunks(self, key: str, arr: zarr.Array, committed: int) -> None:
+        """Every chunk holding a committed frame of ``arr`` exists in the store."""
+        if committed == 0:
+            return
+        grid = [range(-(-committed // arr.chunks[0]))] + [
+            range(-(-s // c)) for s, c in zip(arr.shape[1:], arr.chunks[1:], strict=True)
+        ]
+        expected = (arr._chunk_key(c) for c in itertools.product(*grid))
+        if getattr(arr, "_dimension_separator", ".") == "/":  # nested keys: ask per chunk
+            missing = [k for k in expected if k not in self._store]
+        else:
+            present = {f"{arr.path}/{name}" for name in self._store.listdir(arr.path)}
+            missing = [k for k in expected if k not in present]
+        if missing:
+            first = missing[0].rpartition("/")[2]
+            frame = int(first.split(".")[0]) * arr.chunks[0]
+            raise MissingChunkError(
+                f"{self.path}: data/{key} lacks {len(missing)} chunk file(s), first {first!r} "
+                f"(frame {frame}, episode {self.episode_of(frame)[0]}); the dataset is "
+                "incomplete (a partial copy or a deleted file)"
+            )
+
+    def episode_of(self, frame: int) -> tuple[int, int]:
+        """``(episode, episode-relative frame)`` of a global frame index."""
+        e = int(np.searchsorted(self._ends, frame, side="right"))
+        start = int(self._ends[e - 1]) if e > 0 else 0
+        return e, int(frame) - start
+
+    def _check_finite(self, key: str, values: np.ndarray, global_frames: np.ndarray) -> None:
+        """NaN / inf in a float array is an error naming the key, episode and frame."""
+        if not np.issubdtype(values.dtype, np.floating) or values.size == 0:
+            return
+        ok = np.isfinite(values.reshape(len(values), -1)).all(axis=1)
+        if not ok.all():
+            bad = np.nonzero(~ok)[0]
+            e, f = self.episode_of(int(global_frames[bad[0]]))
+            raise NonFiniteValueError(
+                f"{self.path}: data/{key} has NaN or inf at episode {e}, frame {f}"
+                + (f" (and {len(bad) - 1} more frames)" if len(bad) > 1 else "")
+            )
+
+    def lowdim(self, keys: Iterable[str]) -> dict[str, np.ndarray]:
+        """Every committed frame of each (low-dimensional) key, values checked to be finite."""
+        n = self.num_frames
+        out = {}
+        for key in keys:
+            self._check_key(key)
+            out[key] = self._arrays[key][:n]
+            self._check_finite(key, out[key], np.arange(n))
+        return out
 
     # ------------------------------------------------------------------ properties
     @property
@@ -177,6 +321,7 @@ class DatasetStore:
         for key in keys:
             self._check_key(key)
             out[key] = self._arrays[key][e0 + start : e0 + stop]
+            self._check_finite(key, out[key], np.arange(e0 + start, e0 + stop))
         return out
 
     def take(
@@ -200,6 +345,7 @@ class DatasetStore:
                 out[key] = np.stack([arr[e0 + int(j)] for j in idx]) if idx.size else arr[e0:e0]
             else:
                 out[key] = arr[e0 + lo : e0 + hi][idx - lo]
+            self._check_finite(key, out[key], e0 + idx)
         return out
 
     def episode(self, i: int, keys: Iterable[str] | None = None) -> dict[str, np.ndarray]:
@@ -260,6 +406,7 @@ class DatasetStore:
             chunks=chunks,
             dtype=value.dtype,
             compressor=self._compressor,
+            write_empty_chunks=True,  # an absent chunk always means lost data (see _StrictChunks)
         )
 
     # ------------------------------------------------------------------ derived metadata
@@ -301,27 +448,52 @@ def _open_store(path: Path, mode: str) -> Any:
     if name.endswith(".zip"):
         if mode != "r":
             raise StoreError(f"{path}: zip datasets are read-only here; write a directory store")
-        return zarr.storage.ZipStore(str(path), mode="r")
-    return zarr.storage.DirectoryStore(str(path))
+        store = _ZipStore(str(path), mode="r")
+    else:
+        store = _DirectoryStore(str(path))
+    store.label = str(path)
+    return store
 
 
-def open_dataset(path: str | os.PathLike, mode: str = "r") -> DatasetStore:
+def open_dataset(
+    path: str | os.PathLike, mode: str = "r", check_chunks: bool = True
+) -> DatasetStore:
     """Open an existing dataset (directory ``.zarr`` or ``.zarr.zip``).
 
     ``mode="r"`` reads; ``mode="a"`` appends episodes. Raises ``FileNotFoundError`` when
-    nothing is at ``path`` and :class:`StoreError` when it is not a valid replay buffer.
+    nothing is at ``path`` and :class:`StoreError` when it is not a valid replay buffer or a
+    chunk file of a committed frame is missing (``check_chunks=False`` skips that listing).
     """
     path = Path(path)
     if mode not in ("r", "a"):
         raise ValueError(f"mode must be 'r' or 'a', got {mode!r}")
     if not path.exists():
         raise FileNotFoundError(f"no dataset at {path}")
-    store = _open_store(path, mode)
     try:
+        store = _open_store(path, mode)
         root = zarr.open_group(store=store, mode="r" if mode == "r" else "r+")
-    except Exception as err:  # zarr raises several types for a broken group
-        raise StoreError(f"{path}: cannot open as a zarr group ({err})") from err
-    return DatasetStore(root, path, store, writable=mode == "a")
+    except StoreError:
+        raise
+    except Exception as err:  # zarr / zipfile raise several types for a broken group
+        raise StoreError(f"{path}: cannot open as a zarr group ({_describe(err)})") from err
+    try:
+        return DatasetStore(root, path, store, writable=mode == "a", check_chunks=check_chunks)
+    except StoreError:
+        raise
+    except Exception as err:  # a broken .zarray, an unknown codec, ...
+        raise StoreError(f"{path}: cannot read the dataset ({_describe(err)})") from err
+
+
+def _describe(err: BaseException) -> str:
+    """One line for an exception; zarr leaves some messages unformatted (``'%r'`` + args)."""
+    args = getattr(err, "args", ())
+    if len(args) > 1 and isinstance(args[0], str) and "%" in args[0]:
+        try:
+            return f"{type(err).__name__}: {args[0] % tuple(args[1:])}"
+        except (TypeError, ValueError):
+            pass
+    text = str(err).strip().splitlines()
+    return f"{type(err).__name__}: {text[0] if text else ''}".rstrip(": ")
 
 
 def create_dataset(
@@ -334,16 +506,106 @@ def create_dataset(
 
     ``compressor`` (a numcodecs codec) applies to every data array; the default, Blosc-LZ4,
     decodes faster than the loader can use frames (``benchmarks/store_read.py``).
+    ``overwrite=True`` replaces only a dataset this code wrote (see :func:`is_our_dataset`);
+    to replace one safely, write through :func:`staged_output`.
     """
     path = Path(path)
-    if path.exists() and not overwrite:
-        raise FileExistsError(f"{path} exists; pass overwrite=True to replace it")
-    store = zarr.storage.DirectoryStore(str(path))
+    if path.exists():
+        if not overwrite:
+            raise FileExistsError(f"{path} exists; pass overwrite=true to replace it")
+        _require_replaceable(path)
+    store = _DirectoryStore(str(path))
+    store.label = str(path)
     root = zarr.group(store=store, overwrite=True)
     root.require_group("data")
     meta = root.require_group("meta")
     meta.create_dataset(
         "episode_ends", shape=(0,), chunks=(LOWDIM_CHUNK,), dtype=np.int64, compressor=None
     )
-    root.attrs.update(_jsonable({"exumi_format_version": FORMAT_VERSION, **(attrs or {})}))
+    root.attrs.update(
+        _jsonable({"exumi_format_version": FORMAT_VERSION, "written_by": WRITER, **(attrs or {})})
+    )
     return DatasetStore(root, path, store, writable=True, compressor=compressor)
+
+
+# ---------------------------------------------------------------------- safe replacement
+def is_our_dataset(path: str | os.PathLike) -> bool:
+    """Whether ``path`` is a dataset this code wrote (``written_by`` / format-version attrs)."""
+    path = Path(path)
+    try:
+        if path.is_dir():
+            attrs_file = path / ".zattrs"
+            attrs = json.loads(attrs_file.read_text()) if attrs_file.is_file() else {}
+        elif path.is_file() and path.name.endswith(".zip"):
+            import zipfile
+
+            with zipfile.ZipFile(path) as zf:
+                attrs = json.loads(zf.read(".zattrs")) if ".zattrs" in zf.namelist() else {}
+        else:
+            return False
+    except (OSError, ValueError, KeyError):
+        return False
+    return attrs.get("written_by") == WRITER or "exumi_format_version" in attrs
+
+
+def _require_replaceable(out: Path) -> None:
+    if not is_our_dataset(out):
+        raise FileExistsError(
+            f"{out} exists and is not a dataset written by exumi_jax; overwrite=true replaces "
+            "only those. Choose another out= or remove it yourself."
+        )
+
+
+def _inside(a: Path, b: Path) -> bool:
+    """``a`` is ``b`` or lies inside it (real paths)."""
+    a, b = a.resolve(), b.resolve()
+    return a == b or b in a.parents
+
+
+@contextlib.contextmanager
+def staged_output(
+    out: str | os.PathLike, overwrite: bool = False, sources: Iterable[str | os.PathLike] = ()
+) -> Iterator[Path]:
+    """Write a new dataset (directory or ``.zip``) at ``out`` without risking what is there.
+
+    Yields a temporary sibling path to write to; on success it is renamed to ``out`` (the old
+    dataset, if any, is removed only then), on failure it is removed and ``out`` is untouched.
+    Refuses (``FileExistsError``) when ``out`` exists without ``overwrite`` or is not a dataset
+    of ours, and (:class:`StoreError`) when ``out`` is one of ``sources``, inside one, or holds
+    one.
+    """
+    out = Path(out)
+    for src in sources:
+        src = Path(src)
+        if _inside(out, src) or _inside(src, out):
+            raise StoreError(
+                f"out={out} would overwrite the source {src}; write to another path"
+                if _inside(out, src) and out.resolve() == src.resolve()
+                else f"out={out} and the source {src} overlap (one is inside the other); "
+                "write to another path"
+            )
+    if out.exists():
+        if not overwrite:
+            raise FileExistsError(f"{out} exists; pass overwrite=true to replace it")
+        _require_replaceable(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    suffix = ".zip" if out.name.endswith(".zip") else ""
+    tmp = out.with_name(f".{out.name}.partial-{os.getpid()}{suffix}")
+    old = out.with_name(f".{out.name}.old-{os.getpid()}{suffix}")
+    _remove(tmp)
+    try:
+        yield tmp
+    except BaseException:
+        _remove(tmp)
+        raise
+    if out.exists():
+        os.replace(out, old)
+    os.replace(tmp, out)
+    _remove(old)
+
+
+def _remove(path: Path) -> None:
+    if path.is_dir() and not path.is_symlink():
+        shutil.rmtree(path)
+    elif path.exists() or path.is_symlink():
+        path.unlink()

@@ -33,7 +33,7 @@ from exumi_jax.data import tactile
 from exumi_jax.data.play import PlaySimulator
 from exumi_jax.data.scene import OBJECT_KINDS, WristCamera, sample_object
 from exumi_jax.data.sensor_model import SensorModel
-from exumi_jax.data.store import create_dataset
+from exumi_jax.data.store import create_dataset, staged_output
 
 __all__ = [
     "SyntheticConfig",
@@ -223,12 +223,19 @@ def generate_dataset(
 ) -> dict:
     """Generate ``cfg.episodes`` episodes into a new store at ``out``; returns a summary dict.
 
-    The store is written to ``out`` episode by episode (append-only); the summary (frames,
-    active share, slip share, objects) is also stored in the dataset attributes.
+    The store is written episode by episode (append-only) into a temporary sibling that is
+    renamed to ``out`` when complete (``overwrite`` replaces only a dataset of ours; see
+    :func:`~exumi_jax.data.store.staged_output`); the summary (frames, active share, slip share,
+    objects) is also stored in the dataset attributes.
     """
     out = Path(out)
+    with staged_output(out, overwrite=overwrite) as tmp:
+        return _generate(tmp, out, cfg, progress)
+
+
+def _generate(tmp: Path, out: Path, cfg: SyntheticConfig, progress: bool) -> dict:
     renderer = EpisodeRenderer(cfg)
-    store = create_dataset(out, attrs=renderer.attrs(), overwrite=overwrite)
+    store = create_dataset(tmp, attrs=renderer.attrs())
     frames, active, slip, kinds = 0, 0, 0, []
     bar = tqdm(
         total=cfg.episodes, desc=f"synthetic {cfg.mode}", unit="episode", disable=not progress

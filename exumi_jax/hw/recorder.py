@@ -51,8 +51,9 @@ class RecorderConfig:
     camera_height: int = 480
     camera_fps: float = 30.0
     camera_fourcc: str = "MJPG"
-    # how camera chunks are stored: mp4v (~0.04 MB/s per camera, ~2.6 grey levels mean abs
-    # error on real 9DTact frames) or FFV1 (lossless, ~12 MB/s per camera at 640 x 480 x 30)
+    # how camera chunks are stored: mp4v (~0.03 MB/s per camera, ~2.2 grey levels mean abs
+    # error on real 9DTact frames) or FFV1 (lossless, ~5.4 MB/s per camera at 640 x 480 x 30);
+    # benchmarks/recorder.py --video-codec measures both
     video_codec: str = "mp4v"
     chunk_s: float = 5.0
     status_every_s: float = 1.0

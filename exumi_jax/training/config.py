@@ -1,4 +1,8 @@
-"""The pretraining config: validated dataclasses that Hydra's ``pretrain.yaml`` binds to."""
+"""The pretraining config: validated dataclasses that Hydra's ``pretrain.yaml`` binds to.
+
+Every value is checked when the config is bound (``__post_init__``), before any data is made or
+anything is written: a bad value is one :class:`~exumi_jax.config.ConfigError` line naming it.
+"""
 
 from __future__ import annotations
 
@@ -11,6 +15,14 @@ from exumi_jax.training.state import OptimConfig
 
 __all__ = ["ModelConfig", "AblationConfig", "TrainerConfig", "PretrainConfig", "tpp_config"]
 
+WANDB_MODES = ("offline", "online", "disabled")
+RESUME_MODES = ("auto", "force")
+
+
+def _raise(problems: list[str]) -> None:
+    if problems:
+        raise ValueError("; ".join(problems))
+
 
 @dataclass
 class ModelConfig(TPPArchitecture):
@@ -20,6 +32,59 @@ class ModelConfig(TPPArchitecture):
     name: str = "small"
     vae_weights: str = ""  # a local .npz of VAE parameters to start from (nothing is downloaded)
 
+    def __post_init__(self) -> None:
+        p = []
+        v, f, d = self.vae, self.fusion, self.diffusion
+        if not self.name:
+            p.append("model.name must not be empty")
+        if self.resolution < 1 or self.rgb_resolution < 0:
+            p.append(
+                f"model.resolution must be >= 1 and model.rgb_resolution >= 0, got {self.resolution} and "
+                f"{self.rgb_resolution}"
+            )
+        if not v.channel_mult or min(v.channel_mult) < 1:
+            p.append(
+                f"model.vae.channel_mult must be a non-empty list of ints >= 1, got {v.channel_mult}"
+            )
+        for key, val in (
+            ("vae.base_channels", v.base_channels),
+            ("vae.latent_channels", v.latent_channels),
+            ("vae.blocks", v.blocks),
+            ("fusion.width", f.width),
+            ("fusion.depth", f.depth),
+            ("fusion.decoder_depth", f.decoder_depth),
+            ("fusion.heads", f.heads),
+            ("fusion.patch_size", f.patch_size),
+            ("fusion.max_offset", f.max_offset),
+            ("diffusion.width", d.width),
+            ("diffusion.depth", d.depth),
+            ("diffusion.train_steps", d.train_steps),
+            ("rgb_width", self.rgb_width),
+        ):
+            if val < 1:
+                p.append(f"model.{key} must be >= 1, got {val}")
+        if f.heads >= 1 and f.width % f.heads:
+            p.append(
+                f"model.fusion.width {f.width} must be divisible by model.fusion.heads {f.heads}"
+            )
+        if not 0.0 <= f.max_mask_ratio <= 1.0:
+            p.append(f"model.fusion.max_mask_ratio must be in [0, 1], got {f.max_mask_ratio}")
+        if not 1 <= d.sample_steps <= max(d.train_steps, 1):
+            p.append(
+                f"model.diffusion.sample_steps must be in [1, train_steps = {d.train_steps}], "
+                f"got {d.sample_steps}"
+            )
+        for key in ("diffusion_weight", "recon_weight", "vae_recon_weight", "kl_weight"):
+            if getattr(self, key) < 0:
+                p.append(f"model.{key} must be >= 0, got {getattr(self, key)}")
+        if self.x0_clip <= 0:
+            p.append(f"model.x0_clip must be > 0, got {self.x0_clip}")
+        for key in ("vae_recon_frames", "recon_frames"):
+            if not 0 <= getattr(self, key) <= 4:
+                p.append(f"model.{key} must be in [0, 4] (0 = all 4), got {getattr(self, key)}")
+        _raise(p)
+        super().__post_init__()
+
 
 @dataclass
 class AblationConfig:
@@ -27,6 +92,10 @@ class AblationConfig:
     use_history: bool = True
     use_action: bool = True
     use_rgb: bool = True
+
+    def __post_init__(self) -> None:
+        if not self.name:
+            raise ValueError("ablation.name must not be empty")
 
 
 @dataclass
@@ -63,18 +132,35 @@ class TrainerConfig:
         )
 
     def __post_init__(self) -> None:
-        if self.compute_dtype not in ("float32", "bfloat16"):
-            raise ValueError(
-                f"compute_dtype must be float32 or bfloat16, got {self.compute_dtype!r}"
-            )
-        if self.adam_mu_dtype not in ("float32", "bfloat16"):
-            raise ValueError(
-                f"adam_mu_dtype must be float32 or bfloat16, got {self.adam_mu_dtype!r}"
-            )
-        if self.max_steps < 0 or self.batch_size < 1:
-            raise ValueError("max_steps must be >= 0 and batch_size >= 1")
-        if min(self.eval_every, self.checkpoint_every, self.log_every) < 1:
-            raise ValueError("eval_every, checkpoint_every and log_every must be >= 1")
+        p = []
+        for key in ("compute_dtype", "adam_mu_dtype"):
+            if getattr(self, key) not in ("float32", "bfloat16"):
+                p.append(f"trainer.{key} must be float32 or bfloat16, got {getattr(self, key)!r}")
+        for key, low in (
+            ("seed", 0),
+            ("max_steps", 0),
+            ("batch_size", 1),
+            ("eval_every", 1),
+            ("checkpoint_every", 1),
+            ("log_every", 1),
+            ("warmup_steps", 0),
+            ("num_workers", 0),
+            ("num_devices", 0),
+            ("eval_batches", 0),
+            ("eval_sample_steps", 1),
+            ("keep_checkpoints", 1),
+        ):
+            if getattr(self, key) < low:
+                p.append(f"trainer.{key} must be >= {low}, got {getattr(self, key)}")
+        if not self.lr > 0:
+            p.append(f"trainer.lr must be > 0, got {self.lr}")
+        if self.weight_decay < 0:
+            p.append(f"trainer.weight_decay must be >= 0, got {self.weight_decay}")
+        if not self.grad_clip > 0:
+            p.append(f"trainer.grad_clip must be > 0, got {self.grad_clip}")
+        if not 0.0 <= self.ema_decay < 1.0:
+            p.append(f"trainer.ema_decay must be in [0, 1), got {self.ema_decay}")
+        _raise(p)
 
 
 @dataclass
@@ -85,8 +171,38 @@ class PretrainConfig:
     ablation: AblationConfig = field(default_factory=AblationConfig)
     pipeline: PipelineConfig = field(default_factory=PipelineConfig)
     run_dir: str = "runs/pretrain"
-    wandb: str = "offline"
+    wandb: str = "offline"  # offline | online | disabled
     distributed: bool = False  # call jax.distributed.initialize() (multi-host)
+    # auto: resume from run_dir's checkpoints when the config fits (model and ablation must be
+    # the same; data, pipeline, trainer.seed and trainer.batch_size too unless "force")
+    resume: str = "auto"
+
+    def __post_init__(self) -> None:
+        p = []
+        if self.wandb not in WANDB_MODES:
+            p.append(f"wandb must be offline, online or disabled, got {self.wandb!r}")
+        if self.resume not in RESUME_MODES:
+            p.append(f"resume must be auto or force, got {self.resume!r}")
+        if not self.run_dir:
+            p.append("run_dir must not be empty")
+        pl = self.pipeline
+        for key, model_side in (
+            ("resolution", self.model.resolution),
+            ("rgb_resolution", self.model.rgb_resolution),
+        ):
+            if getattr(pl, key) not in (0, model_side):
+                p.append(
+                    f"pipeline.{key} is taken from model.{key} ({model_side}): leave it unset, "
+                    f"got {getattr(pl, key)}"
+                )
+        if pl.jitter < 0 or pl.samples_per_epoch < 0 or pl.pixel_threshold < 0:
+            p.append(
+                "pipeline.jitter, pipeline.samples_per_epoch and pipeline.pixel_threshold must "
+                f"be >= 0, got {pl.jitter}, {pl.samples_per_epoch} and {pl.pixel_threshold}"
+            )
+        if not 0.0 <= pl.share_threshold <= 1.0:
+            p.append(f"pipeline.share_threshold must be in [0, 1], got {pl.share_threshold}")
+        _raise(p)
 
 
 def tpp_config(cfg: PretrainConfig) -> TPPConfig:

@@ -5,6 +5,13 @@ RNG and the data iterator are all restored, so a resumed run continues exactly).
 ``metrics.jsonl`` (train rows: ``train/*``, ``lr``, ``grad_norm``, ``samples_per_s``,
 ``data_wait_s``; eval rows: ``val/mse``, ``val/mse_shuffled_actions``), eval panels under
 ``panels/`` and checkpoints under ``checkpoints/``.
+
+One run owns ``run_dir`` (see ``run_dir.py``): ``run_dir/.lock`` is taken before anything there
+is written and released at the end, also on errors. A resume first checks that the saved config
+fits the new one (``resume=force`` for other data); a checkpoint that does not restore is
+reported and set aside, and the one before it used. On resume from step S the rows after S in
+``metrics.jsonl`` are dropped (the run logs them again); a fresh start keeps an old
+``metrics.jsonl`` as ``metrics.<time>.jsonl``.
 """
 
 from __future__ import annotations
@@ -12,7 +19,7 @@ from __future__ import annotations
 import json
 import logging
 import time
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from pathlib import Path
 from typing import Any
 
@@ -23,12 +30,13 @@ from flax import nnx
 from tqdm import tqdm
 
 from exumi_jax.data.default_dataset import resolve_dataset
-from exumi_jax.data.pipeline import make_loader, pipeline_info
+from exumi_jax.data.pipeline import ChunkSource
 from exumi_jax.models.tpp import TPP
 from exumi_jax.training.checkpoint import Checkpointer
 from exumi_jax.training.config import PretrainConfig, tpp_config
 from exumi_jax.training.logger import MetricsLogger, save_panel
 from exumi_jax.training.memory import release_host_memory
+from exumi_jax.training.run_dir import RunDirLock, check_resume, set_aside_metrics, trim_metrics
 from exumi_jax.training.state import init_state, lr_schedule, make_optimizer
 from exumi_jax.training.step import (
     ModelBinder,
@@ -110,30 +118,80 @@ def run(cfg: PretrainConfig, progress: bool = True, stop_at: int | None = None) 
     """Train (or resume) TPP; returns the last train and eval metrics and the checkpoint dir.
 
     ``stop_at`` ends this invocation early at that step (with a checkpoint), as a preemption
-    would; the schedule still targets ``trainer.max_steps``.
+    would; the schedule still targets ``trainer.max_steps``. Raises
+    :class:`~exumi_jax.training.run_dir.RunDirLocked` when another run holds ``run_dir``,
+    :class:`~exumi_jax.training.run_dir.ResumeMismatch` when the config does not fit the run
+    being resumed and :class:`~exumi_jax.training.run_dir.NoUsableCheckpoint` when no
+    checkpoint restores.
     """
-    tr = cfg.trainer
-    run_dir = Path(cfg.run_dir)
-    run_dir.mkdir(parents=True, exist_ok=True)
+    if cfg.model.vae_weights and not Path(cfg.model.vae_weights).exists():
+        raise FileNotFoundError(
+            f"model.vae_weights {cfg.model.vae_weights} not found (weights are never downloaded)"
+        )
     if cfg.distributed:
         jax.distributed.initialize()
+    run_dir = Path(cfg.run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    lock = RunDirLock(run_dir)
+    if jax.process_index() == 0:  # one lock per run, held by its first process
+        lock.acquire()  # before anything in run_dir is written or deleted
+    try:
+        ckpt = Checkpointer(run_dir, cfg.trainer.keep_checkpoints)
+        try:
+            return _train(cfg, run_dir, ckpt, progress, stop_at)
+        finally:
+            ckpt.close()
+    finally:
+        lock.release()
 
-    # ---------------------------------------------------------------- data
-    data_path = resolve_dataset(cfg.data, progress=progress)
-    popts = {
-        **asdict(cfg.pipeline),
-        "resolution": cfg.model.resolution,
-        "rgb_resolution": cfg.model.rgb_resolution,
-    }
-    info = pipeline_info(data_path, "train", tr.seed, **popts)
+
+def _saved_config(ckpt: Checkpointer, run_dir: Path) -> tuple[int | None, dict, str | None]:
+    """``(step, config, data_path)`` of the run being resumed: the newest readable checkpoint
+    meta, else ``config.json``."""
+    found = ckpt.latest_meta()
+    if found is not None and "config" in found[1]:
+        step, meta = found
+        return step, meta["config"], meta.get("data_path")
+    path = run_dir / "config.json"
+    config = json.loads(path.read_text()) if path.exists() else {}
+    return ckpt.latest_step(), config, None
+
+
+def _train(
+    cfg: PretrainConfig, run_dir: Path, ckpt: Checkpointer, progress: bool, stop_at: int | None
+) -> dict[str, Any]:
+    tr = cfg.trainer
+    primary = jax.process_index() == 0
     mesh = make_mesh(tr.num_devices or None)
     n_dev = mesh.devices.size
     if tr.batch_size % n_dev:
         raise ValueError(f"trainer.batch_size {tr.batch_size} must be divisible by {n_dev} devices")
-    loader = make_loader(data_path, tr.batch_size, "train", tr.seed, tr.num_workers, **popts)
-    val_info = pipeline_info(data_path, "val", tr.seed, **popts)
-    val_bs = (min(tr.batch_size, val_info["samples_per_epoch"]) // n_dev) * n_dev
-    val_loader = make_loader(data_path, val_bs, "val", tr.seed, 0, **popts) if val_bs else None
+    config = _jsonable(asdict(cfg))
+    force = cfg.resume == "force"
+    # model, ablation and data settings are checked before any data is made
+    saved = _saved_config(ckpt, run_dir) if ckpt.all_steps() else None
+    if saved is not None and (note := check_resume(run_dir, saved[0], saved[1], config, force)):
+        print(note)
+
+    # ---------------------------------------------------------------- data
+    data_path = Path(resolve_dataset(cfg.data, progress=progress)).resolve()
+    if saved is not None and saved[2]:  # e.g. where the default (data.path "") resolved to
+        check_resume(run_dir, saved[0], {}, {}, force, saved[2], str(data_path))
+    pipe = replace(
+        cfg.pipeline, resolution=cfg.model.resolution, rgb_resolution=cfg.model.rgb_resolution
+    )
+    source = ChunkSource(data_path, pipe, tr.seed)  # opened once; each split indexed once
+    info = source.info("train")
+    loader = source.loader("train", tr.batch_size, tr.num_workers)
+    val_loader = None
+    if source.has_split("val"):
+        val_bs = (min(tr.batch_size, source.info("val")["samples_per_epoch"]) // n_dev) * n_dev
+        val_loader = source.loader("val", val_bs) if val_bs else None
+    else:
+        print(
+            f"{data_path}: {source.store.num_episodes} episode(s), no validation split "
+            f"(one episode in {pipe.val_every} goes to validation): val metrics are skipped"
+        )
 
     # ---------------------------------------------------------------- model, optimizer, state
     model = build_model(cfg)
@@ -149,23 +207,37 @@ def run(cfg: PretrainConfig, progress: bool = True, stop_at: int | None = None) 
     predict = make_predict(bind, tr.eval_sample_steps)
 
     # ---------------------------------------------------------------- resume
-    ckpt = Checkpointer(run_dir, tr.keep_checkpoints)
     data_it = iter(loader)
     meta = {
-        "config": _jsonable(asdict(cfg)),
+        "config": config,
         "data_path": str(data_path),
         "action_stats": info["action_stats"],
         "pipeline": {k: v for k, v in info.items() if k != "action_stats"},
     }
     restored = ckpt.restore(state, data_it)
     if restored is not None:
-        step0, state, _ = restored
+        step0, state, old_meta = restored
+        if saved is not None and step0 != saved[0] and "config" in old_meta:
+            check_resume(
+                run_dir,
+                step0,
+                old_meta["config"],
+                config,
+                force,
+                old_meta.get("data_path"),
+                str(data_path),
+            )
         print(f"resumed from {ckpt.dir}/{step0}")
+        if primary and (n := trim_metrics(run_dir, step0)):
+            print(f"metrics.jsonl: dropped {n} rows after step {step0} (logged again on the way)")
+    elif primary and (old := set_aside_metrics(run_dir)) is not None:
+        print(f"fresh start: the previous metrics.jsonl is kept as {old}")
     state = replicate(state, mesh)
-    (run_dir / "config.json").write_text(json.dumps(meta["config"], indent=2))
+    if primary:
+        (run_dir / "config.json").write_text(json.dumps(config, indent=2))
 
     # ---------------------------------------------------------------- train loop
-    logger = MetricsLogger(run_dir, cfg.wandb, config=meta["config"])
+    logger = MetricsLogger(run_dir, cfg.wandb, config=config)
     eval_key = jax.random.fold_in(jax.random.wrap_key_data(jnp.asarray(state["rng"])), 0x5EED)
     last_train, last_eval = {}, {}
     step = int(state["step"])
@@ -212,7 +284,7 @@ def run(cfg: PretrainConfig, progress: bool = True, stop_at: int | None = None) 
                 ckpt.save(step, state, data_it, meta)
     finally:
         bar.close()
-        ckpt.close()
+        ckpt.wait()
         logger.close()
         if hasattr(data_it, "close"):
             data_it.close()

@@ -1,0 +1,55 @@
+"""Check a dataset for damage.
+
+    python -m experiments.check_dataset path=data/play.zarr [validate=full]
+
+``validate=open`` (default) checks the structure (every chunk file present, schema shapes and
+dtypes, ``episode_ends``) and the low-dimensional values; ``validate=full`` reads every frame
+(decodes every chunk, NaN / inf, timestamps, tactile activity). Prints a report and exits 1
+when anything is wrong, naming the array, chunk, episode, key or frame at fault.
+"""
+
+from __future__ import annotations
+
+import sys
+from dataclasses import dataclass
+
+import hydra
+from omegaconf import DictConfig
+
+from exumi_jax.config import register_schema, run_or_exit
+from exumi_jax.data.check import check_dataset, format_dataset_report
+
+
+@dataclass
+class CheckDatasetConfig:
+    path: str = "???"
+    validate: str = "open"  # open: structure + low-dim values; full: read everything
+    pixel_threshold: float = 10.0
+    share_threshold: float = 0.01
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        if self.validate not in ("open", "full"):
+            raise ValueError(f"validate must be open or full, got {self.validate!r}")
+
+
+register_schema("check_dataset_schema", CheckDatasetConfig)
+
+
+def run(cfg: CheckDatasetConfig):
+    report = check_dataset(
+        cfg.path, cfg.validate == "full", cfg.pixel_threshold, cfg.share_threshold, cfg.progress
+    )
+    print(format_dataset_report(report))
+    if not report.ok:
+        sys.exit(1)
+    return report
+
+
+@hydra.main(config_path="../configs", config_name="check_dataset", version_base="1.3")
+def main(cfg: DictConfig) -> None:
+    run_or_exit(run, cfg, CheckDatasetConfig)
+
+
+if __name__ == "__main__":
+    main()
