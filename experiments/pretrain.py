@@ -15,6 +15,7 @@ from omegaconf import DictConfig
 
 from exumi_jax.config import register_schema, run_or_exit
 from exumi_jax.training.config import PretrainConfig
+from exumi_jax.training.evaluation import beats_persistence_line
 from exumi_jax.training.pretrain import run
 
 register_schema("pretrain_schema", PretrainConfig)
@@ -23,13 +24,9 @@ register_schema("pretrain_schema", PretrainConfig)
 def pretrain(cfg: PretrainConfig) -> dict:
     result = run(cfg)
     train, ev = result["train"], result["eval"]
-    print(f"step {result['step']}: train loss {train.get('train/loss', float('nan')):.4f}", end="")
-    if ev:
-        print(
-            f", val pixel MSE {ev['val/mse']:.5f} (shuffled actions {ev['val/mse_shuffled_actions']:.5f})",
-            end="",
-        )
-    print(f"\ncheckpoints: {result['checkpoints']}")
+    print(f"step {result['step']}: train loss {train.get('train/loss', float('nan')):.4f}")
+    print(beats_persistence_line(ev))
+    print(f"checkpoints: {result['checkpoints']}")
     return result
 
 

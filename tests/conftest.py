@@ -2,18 +2,30 @@
 
 from __future__ import annotations
 
+import atexit
 import os
+import shutil
 import tempfile
-from pathlib import Path
 
-import pytest
+# One persistent XLA compilation cache for the session (and the subprocesses it starts): the
+# training tests build the same tiny train step in several runs, each of which would otherwise
+# compile it again (tens of seconds on 2 cores). Set before jax is imported.
+_XLA_CACHE = tempfile.mkdtemp(prefix="exumi_test_xla_")
+os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", _XLA_CACHE)
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
+from pathlib import Path  # noqa: E402
 
-from exumi_jax.assets import SENSOR_LEFT
-from exumi_jax.data.synthetic import SyntheticConfig, generate_dataset
+import pytest  # noqa: E402
+
+from exumi_jax.assets import SENSOR_LEFT  # noqa: E402
+from exumi_jax.data.synthetic import SyntheticConfig, generate_dataset  # noqa: E402
 
 # derived statistics (and generated defaults) go to a cache folder: keep the tests' own, so the
 # suite never reads or fills the user's ~/.cache/exumi_jax (subprocesses inherit it)
-os.environ["EXUMI_CACHE"] = tempfile.mkdtemp(prefix="exumi_test_cache_")
+os.environ["EXUMI_CACHE"] = _STATS_CACHE = tempfile.mkdtemp(prefix="exumi_test_cache_")
+for _tmp in (_XLA_CACHE, _STATS_CACHE):
+    atexit.register(shutil.rmtree, _tmp, ignore_errors=True)
 
 
 @pytest.fixture(scope="session")

@@ -277,3 +277,27 @@ def test_rejection_checks_the_frames_returned(tmp_path):
     # the reported acceptance rate is the rate of this rule: the share of first draws accepted
     first_accepted = np.mean([int(s["draws"]) == 1 for s in samples])
     assert abs(first_accepted - source.info("train")["acceptance_rate"]) < 0.1
+
+
+def test_rejection_needs_an_active_frame_among_those_returned():
+    """Only frame 10 is active; chunks whose random history *could* include it but did not are
+    redrawn, and the acceptance rate is the exact rate of first draws that succeed."""
+    from exumi_jax.data.chunks import ChunkConfig, ChunkIndex
+
+    active = np.zeros(60, bool)
+    active[10] = True
+    index = ChunkIndex(np.array([60]), np.array([0]), active, np.array([60]), ChunkConfig())
+    first_ok = 0
+    for seed in range(400):
+        rng = np.random.default_rng(seed)
+        _, start, frames, draws = index.draw(rng)
+        assert 10 in frames, (start, frames)
+        first_ok += draws == 1
+    # by hand: starts 0..38 (span 22); frame 10 is fixed (current or future) for starts with
+    # 10 - start in {9, 12, 15, 18, 21}; it is in the 9-frame earlier pool for starts 2..10,
+    # drawn (3 of 9) with probability 1 - C(8,3)/C(9,3) = 1/3
+    fixed = sum((10 - s) in (9, 12, 15, 18, 21) for s in range(39))
+    in_pool = sum(0 <= 10 - s < 9 for s in range(39))
+    expected = (fixed + in_pool / 3) / 39
+    assert index.acceptance_rate == pytest.approx(expected)
+    assert abs(first_ok / 400 - expected) < 0.05

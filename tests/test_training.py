@@ -114,6 +114,11 @@ def test_loss_falls_on_tiny_synthetic_data(trained):
     evals = [r for r in rows(run_dir) if "val/mse" in r]
     assert [r["step"] for r in evals] == [150] and all(evals[0][k] == v for k, v in ev.items())
     assert np.isfinite(ev["val/mse"]) and np.isfinite(ev["val/mse_shuffled_actions"])
+    # the baselines ride along on the same chunks (issue "TPP must learn": the model does not
+    # beat persistence yet, so this only checks they are there and sane)
+    assert 0 < ev["val/mse_persistence"] < 1 and 0 < ev["val/mse_mean_frame"] < 1
+    assert len(ev["val/mse_per_step"]) == 4 and ev["val/chunks"] >= 1
+    assert np.mean(ev["val/mse_per_step"]) == pytest.approx(ev["val/mse"], rel=1e-6)
     # shuffling the actions changes the val predictions (with a fixed DDIM key): equal values
     # would mean the actions never reach the head (measured difference 6.7e-4)
     assert abs(ev["val/mse"] - ev["val/mse_shuffled_actions"]) > 1e-5
@@ -261,6 +266,7 @@ def test_cli_end_to_end_and_rerun_resumes(data, tmp_path):
     res = subprocess.run(args, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=600)
     assert res.returncode == 0, res.stderr[-3000:]
     assert "val pixel MSE" in res.stdout and "checkpoints:" in res.stdout
+    assert "persistence" in res.stdout and "beat persistence" in res.stdout
     r = rows(run_dir)
     assert any("train/loss" in x for x in r)
     assert any("val/mse" in x and "val/mse_shuffled_actions" in x for x in r)

@@ -88,16 +88,22 @@ class MetricsLogger:
             )
 
     def log(self, step: int, metrics: dict[str, Any]) -> None:
-        row = {"step": int(step)}
+        row: dict[str, Any] = {"step": int(step)}
+        flat = {}  # wandb gets one scalar per list element (val/mse_per_step/1 ...)
         for k, v in metrics.items():
-            v = float(v)
-            if not math.isfinite(v):
-                raise FloatingPointError(f"step {step}: {k} = {v} is not finite")
-            row[k] = v
+            values = [float(x) for x in v] if isinstance(v, list | tuple | np.ndarray) else None
+            for x in values if values is not None else [float(v)]:
+                if not math.isfinite(x):
+                    raise FloatingPointError(f"step {step}: {k} = {v} is not finite")
+            row[k] = values if values is not None else float(v)
+            if values is None:
+                flat[k] = row[k]
+            else:
+                flat.update({f"{k}/{i + 1}": x for i, x in enumerate(values)})
         with self.path.open("a") as f:
             f.write(json.dumps(row) + "\n")
         if self.run is not None:
-            self.run.log(row, step=int(step))
+            self.run.log(flat, step=int(step))
 
     def image(self, step: int, key: str, path: Path) -> None:
         if self.run is not None:

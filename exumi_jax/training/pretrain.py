@@ -3,7 +3,8 @@
 ``run(cfg)`` trains from scratch or resumes from ``cfg.run_dir`` (model, optimizer, EMA, step,
 RNG and the data iterator are all restored, so a resumed run continues exactly). It writes
 ``metrics.jsonl`` (train rows: ``train/*``, ``lr``, ``grad_norm``, ``samples_per_s``,
-``data_wait_s``; eval rows: ``val/mse``, ``val/mse_shuffled_actions``), eval panels under
+``data_wait_s``; eval rows: ``val/mse`` beside ``val/mse_persistence``, ``val/mse_mean_frame``,
+``val/mse_shuffled_actions`` and ``val/mse_per_step``, see ``evaluation.py``), eval panels under
 ``panels/`` and checkpoints under ``checkpoints/``.
 
 One run owns ``run_dir`` (see ``run_dir.py``): ``run_dir/.lock`` is taken before anything there
@@ -34,6 +35,7 @@ from exumi_jax.data.pipeline import ChunkSource
 from exumi_jax.models.tpp import TPP
 from exumi_jax.training.checkpoint import Checkpointer
 from exumi_jax.training.config import PretrainConfig, tpp_config
+from exumi_jax.training.evaluation import evaluate_predictions
 from exumi_jax.training.logger import MetricsLogger, save_panel
 from exumi_jax.training.memory import release_host_memory
 from exumi_jax.training.run_dir import RunDirLock, check_resume, set_aside_metrics, trim_metrics
@@ -88,30 +90,16 @@ def load_vae_params(model: TPP, path: str) -> None:
 
 def evaluate(
     predict, params, loader, mesh, key, max_batches: int
-) -> tuple[dict[str, float], tuple | None]:
-    """Val pixel MSE of DDIM predictions, and the same with actions shuffled within the batch."""
-    se, se_shuf, n = 0.0, 0.0, 0
-    panel = None
+) -> tuple[dict[str, Any], tuple | None]:
+    """Val pixel MSE of DDIM predictions beside persistence, the mean frame and shuffled actions
+    (:mod:`exumi_jax.training.evaluation`); ``max_batches`` 0 = the whole validation set."""
     it = iter(loader)
-    for b, host in enumerate(it):
-        if b >= max_batches:
-            break
-        batch = shard_batch(host, mesh)
-        k = jax.random.fold_in(key, b)
-        pred = np.asarray(predict(params, batch, k))
-        shuffled = dict(batch, actions=jnp.roll(batch["actions"], 1, axis=0))
-        pred_s = np.asarray(predict(params, shuffled, k))
-        true = np.asarray(host["tactile_future"])
-        se += float(np.mean((pred - true) ** 2)) * len(true)
-        se_shuf += float(np.mean((pred_s - true) ** 2)) * len(true)
-        n += len(true)
-        if panel is None:
-            panel = (pred, true, np.asarray(host["tactile_history"]))
-    if hasattr(it, "close"):
-        it.close()
-    if n == 0:
-        return {}, None
-    return {"val/mse": se / n, "val/mse_shuffled_actions": se_shuf / n}, panel
+    try:
+        pairs = ((host, shard_batch(host, mesh)) for host in it)
+        return evaluate_predictions(predict, params, pairs, key, max_batches or None)
+    finally:
+        if hasattr(it, "close"):
+            it.close()
 
 
 def run(cfg: PretrainConfig, progress: bool = True, stop_at: int | None = None) -> dict[str, Any]:

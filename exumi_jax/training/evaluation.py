@@ -1,0 +1,117 @@
+"""Validation of TPP predictions beside the trivial baselines, on exactly the same chunks.
+
+Every eval reports, over the validation chunks (images in [0, 1], pixel MSE):
+
+- ``val/mse``: DDIM predictions of the 4 future frames;
+- ``val/mse_shuffled_actions``: the same with each chunk's actions taken from another chunk of
+  the batch (same sampling key): how much the model uses the actions;
+- ``val/mse_persistence``: the current frame (last history step) repeated 4 times, the
+  do-nothing baseline a model must beat;
+- ``val/mse_mean_frame``: the per-pixel mean of all evaluated future frames (the best constant
+  image for these chunks);
+- ``val/mse_per_step``: ``val/mse`` for t+1 .. t+4 (a list);
+- ``val/chunks``: how many chunks were evaluated.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterable
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+__all__ = ["persistence", "ErrorAccumulator", "evaluate_predictions", "beats_persistence_line"]
+
+
+def persistence(history: np.ndarray, steps: int = 4) -> np.ndarray:
+    """``(B, T_h, H, W, C)`` history -> ``(B, steps, H, W, C)``: the last frame repeated."""
+    return np.repeat(history[:, -1:], steps, axis=1)
+
+
+class ErrorAccumulator:
+    """Running squared errors per future step, and the moments for the mean-frame baseline."""
+
+    def __init__(self) -> None:
+        self.se: dict[str, np.ndarray] = {}
+        self.n = 0
+        self._sum: np.ndarray | None = None
+        self._sum_sq: np.ndarray | None = None
+        self._frames = 0
+
+    def add(self, name: str, pred: np.ndarray, true: np.ndarray) -> None:
+        """``pred``, ``true`` ``(B, T, H, W, C)``: add per-step sums of squared errors."""
+        per_step = np.sum(np.square(pred.astype(np.float64) - true), axis=(0, 2, 3, 4))
+        self.se[name] = self.se.get(name, 0.0) + per_step
+
+    def add_truth(self, true: np.ndarray) -> None:
+        """Count the chunks and keep the per-pixel moments of the true future frames."""
+        flat = true.astype(np.float64).reshape((-1,) + true.shape[2:])
+        if self._sum is None:
+            self._sum, self._sum_sq = np.zeros(flat.shape[1:]), np.zeros(flat.shape[1:])
+        self._sum += flat.sum(axis=0)
+        self._sum_sq += np.square(flat).sum(axis=0)
+        self._frames += len(flat)
+        self.n += len(true)
+
+    def metrics(self, prefix: str = "val/") -> dict[str, Any]:
+        if self.n == 0:
+            return {}
+        per_pixel = self._sum is not None and self._sum[..., 0].size * self._sum.shape[-1]
+        out: dict[str, Any] = {}
+        for name, se in self.se.items():
+            per_step = se / (self.n * per_pixel)
+            out[f"{prefix}{name}"] = float(per_step.mean())
+            if name == "mse":
+                out[f"{prefix}mse_per_step"] = [float(x) for x in per_step]
+        mean = self._sum / self._frames
+        out[f"{prefix}mse_mean_frame"] = float(np.mean(self._sum_sq / self._frames - mean**2))
+        out[f"{prefix}chunks"] = float(self.n)
+        return out
+
+
+def evaluate_predictions(
+    predict: Callable[[Any, dict, jax.Array], jax.Array],
+    params: Any,
+    batches: Iterable[tuple[dict[str, np.ndarray], dict[str, jax.Array]]],
+    key: jax.Array,
+    max_batches: int | None = None,
+) -> tuple[dict[str, Any], tuple | None]:
+    """Metrics of the module docstring over ``(host batch, device batch)`` pairs, and a panel
+    ``(pred, true, history)`` of the first batch for plotting."""
+    acc = ErrorAccumulator()
+    panel = None
+    for b, (host, batch) in enumerate(batches):
+        if max_batches is not None and b >= max_batches:
+            break
+        k = jax.random.fold_in(key, b)
+        pred = np.asarray(predict(params, batch, k))
+        shuffled = dict(batch, actions=jnp.roll(batch["actions"], 1, axis=0))
+        pred_s = np.asarray(predict(params, shuffled, k))
+        true = np.asarray(host["tactile_future"])
+        history = np.asarray(host["tactile_history"])
+        acc.add_truth(true)
+        acc.add("mse", pred, true)
+        acc.add("mse_shuffled_actions", pred_s, true)
+        acc.add("mse_persistence", persistence(history, true.shape[1]), true)
+        if panel is None:
+            panel = (pred, true, history)
+    return acc.metrics(), panel
+
+
+def beats_persistence_line(ev: dict[str, Any]) -> str:
+    """The end-of-run line: val MSE beside persistence, the mean frame and shuffled actions."""
+    if not ev:
+        return "no validation metrics"
+    mse, pers = ev["val/mse"], ev["val/mse_persistence"]
+    line = (
+        f"val pixel MSE {mse:.5f} on {int(ev['val/chunks'])} chunks (persistence "
+        f"{pers:.5f}, mean frame {ev['val/mse_mean_frame']:.5f}, shuffled actions "
+        f"{ev['val/mse_shuffled_actions']:.5f})"
+    )
+    if mse >= pers:
+        line += f"\nthe model does NOT beat persistence (the current frame repeated): {mse / pers:.2f}x its error"
+    else:
+        line += f"\nthe model beats persistence: {mse / pers:.2f}x its error"
+    return line
