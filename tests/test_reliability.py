@@ -15,13 +15,13 @@ import zarr
 from experiments import import_zarr, make_synthetic
 from exumi_jax.data import synthetic
 from exumi_jax.data.check import check_dataset
+from exumi_jax.data.replace import staged_output
 from exumi_jax.data.store import (
     MissingChunkError,
     NonFiniteValueError,
     StoreError,
     create_dataset,
     open_dataset,
-    staged_output,
 )
 from exumi_jax.data.synthetic import SyntheticConfig, generate_dataset
 

@@ -25,8 +25,9 @@ import zarr
 from imagecodecs.numcodecs import Jpegxl
 from tqdm.auto import tqdm
 
+from exumi_jax.data.replace import staged_output
 from exumi_jax.data.schema import EPISODE_KEYS, IMAGE_KEYS
-from exumi_jax.data.store import WRITER, create_dataset, open_dataset, staged_output
+from exumi_jax.data.store import WRITER, create_dataset, open_dataset
 
 __all__ = ["detect_tactile_order", "import_dataset", "export_umi", "ORDERS", "ConvertError"]
 

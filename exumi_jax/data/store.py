@@ -24,20 +24,19 @@ values: a chunk that goes missing after the open is an error naming the array an
 (zarr itself would return zeros), and a NaN or inf in a float array is an error naming the key,
 episode and frame. ``experiments.check_dataset`` reads everything.
 
-Replacing a dataset (``overwrite=true`` of the CLIs) goes through :func:`staged_output`: the
+Replacing a dataset (``overwrite=true`` of the CLIs) goes through
+:func:`exumi_jax.data.replace.staged_output`: the
 new dataset is written to a temporary sibling and renamed into place, and only a dataset this
 code wrote (a marker in its attributes) is ever replaced.
 """
 
 from __future__ import annotations
 
-import contextlib
 import itertools
 import json
 import logging
 import os
-import shutil
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -54,7 +53,6 @@ __all__ = [
     "NonFiniteValueError",
     "open_dataset",
     "create_dataset",
-    "staged_output",
     "is_our_dataset",
     "FORMAT_VERSION",
     "WRITER",
@@ -507,13 +505,13 @@ def create_dataset(
     ``compressor`` (a numcodecs codec) applies to every data array; the default, Blosc-LZ4,
     decodes faster than the loader can use frames (``benchmarks/store_read.py``).
     ``overwrite=True`` replaces only a dataset this code wrote (see :func:`is_our_dataset`);
-    to replace one safely, write through :func:`staged_output`.
+    to replace one safely, write through :func:`exumi_jax.data.replace.staged_output`.
     """
     path = Path(path)
     if path.exists():
         if not overwrite:
             raise FileExistsError(f"{path} exists; pass overwrite=true to replace it")
-        _require_replaceable(path)
+        require_replaceable(path)
     store = _DirectoryStore(str(path))
     store.label = str(path)
     root = zarr.group(store=store, overwrite=True)
@@ -548,64 +546,10 @@ def is_our_dataset(path: str | os.PathLike) -> bool:
     return attrs.get("written_by") == WRITER or "exumi_format_version" in attrs
 
 
-def _require_replaceable(out: Path) -> None:
+def require_replaceable(out: Path) -> None:
+    """``FileExistsError`` unless ``out`` is a dataset this code wrote."""
     if not is_our_dataset(out):
         raise FileExistsError(
             f"{out} exists and is not a dataset written by exumi_jax; overwrite=true replaces "
             "only those. Choose another out= or remove it yourself."
         )
-
-
-def _inside(a: Path, b: Path) -> bool:
-    """``a`` is ``b`` or lies inside it (real paths)."""
-    a, b = a.resolve(), b.resolve()
-    return a == b or b in a.parents
-
-
-@contextlib.contextmanager
-def staged_output(
-    out: str | os.PathLike, overwrite: bool = False, sources: Iterable[str | os.PathLike] = ()
-) -> Iterator[Path]:
-    """Write a new dataset (directory or ``.zip``) at ``out`` without risking what is there.
-
-    Yields a temporary sibling path to write to; on success it is renamed to ``out`` (the old
-    dataset, if any, is removed only then), on failure it is removed and ``out`` is untouched.
-    Refuses (``FileExistsError``) when ``out`` exists without ``overwrite`` or is not a dataset
-    of ours, and (:class:`StoreError`) when ``out`` is one of ``sources``, inside one, or holds
-    one.
-    """
-    out = Path(out)
-    for src in sources:
-        src = Path(src)
-        if _inside(out, src) or _inside(src, out):
-            raise StoreError(
-                f"out={out} would overwrite the source {src}; write to another path"
-                if _inside(out, src) and out.resolve() == src.resolve()
-                else f"out={out} and the source {src} overlap (one is inside the other); "
-                "write to another path"
-            )
-    if out.exists():
-        if not overwrite:
-            raise FileExistsError(f"{out} exists; pass overwrite=true to replace it")
-        _require_replaceable(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    suffix = ".zip" if out.name.endswith(".zip") else ""
-    tmp = out.with_name(f".{out.name}.partial-{os.getpid()}{suffix}")
-    old = out.with_name(f".{out.name}.old-{os.getpid()}{suffix}")
-    _remove(tmp)
-    try:
-        yield tmp
-    except BaseException:
-        _remove(tmp)
-        raise
-    if out.exists():
-        os.replace(out, old)
-    os.replace(tmp, out)
-    _remove(old)
-
-
-def _remove(path: Path) -> None:
-    if path.is_dir() and not path.is_symlink():
-        shutil.rmtree(path)
-    elif path.exists() or path.is_symlink():
-        path.unlink()

@@ -31,9 +31,10 @@ from exumi_jax import geometry
 from exumi_jax.assets import SENSOR_LEFT
 from exumi_jax.data import tactile
 from exumi_jax.data.play import PlaySimulator
+from exumi_jax.data.replace import staged_output
 from exumi_jax.data.scene import OBJECT_KINDS, WristCamera, sample_object
 from exumi_jax.data.sensor_model import SensorModel
-from exumi_jax.data.store import create_dataset, staged_output
+from exumi_jax.data.store import create_dataset
 
 __all__ = [
     "SyntheticConfig",
@@ -225,7 +226,7 @@ def generate_dataset(
 
     The store is written episode by episode (append-only) into a temporary sibling that is
     renamed to ``out`` when complete (``overwrite`` replaces only a dataset of ours; see
-    :func:`~exumi_jax.data.store.staged_output`); the summary (frames, active share, slip share,
+    :func:`~exumi_jax.data.replace.staged_output`); the summary (frames, active share, slip share,
     objects) is also stored in the dataset attributes.
     """
     out = Path(out)
