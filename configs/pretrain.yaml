@@ -22,6 +22,13 @@ pipeline:
   action_stride: 1
   pixel_threshold: 10.0
   share_threshold: 0.01
+  # The validation set is fixed by the data and these three, never by trainer.seed: one
+  # episode in val_every is held out (split_seed picks which), and val_chunks active chunks,
+  # shared out evenly over the held-out episodes and evenly spaced in each, are evaluated
+  # (0 = every non-overlapping one). Default data: 6 of 48 episodes, 256 chunks.
+  val_every: 8
+  split_seed: 0
+  val_chunks: 256
 
 hydra:
   run:

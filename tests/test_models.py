@@ -91,6 +91,18 @@ def test_ddim_recovers_a_point_mass():
     out = ddim_sample(eps_fn, sched, x0.shape, jax.random.key(0), steps=5)
     np.testing.assert_allclose(out, x0, atol=1e-4)
 
+    def v_fn(x, t):  # the same field in the v parametrisation
+        return sched.velocity(x0, t, eps_fn(x, t))
+
+    for temperature in (1.0, 0.0):
+        out = ddim_sample(
+            v_fn, sched, x0.shape, jax.random.key(1), 5, temperature=temperature, prediction="v"
+        )
+        np.testing.assert_allclose(out, x0, atol=1e-4)
+    x0_hat, eps = sched.split(jnp.ones((2, 3, 4)), jnp.array([10, 900]), jnp.zeros((2, 3, 4)), "v")
+    ab = sched.alpha_bar[jnp.array([10, 900])][:, None, None]
+    np.testing.assert_allclose(x0_hat, jnp.sqrt(ab) * jnp.ones((2, 3, 4)), rtol=1e-6)
+
 
 def _cond(m, batch):
     mean, _ = m._encode_frames(batch["tactile_history"])
@@ -265,3 +277,46 @@ def test_bfloat16_loss_runs():
     assert np.isfinite(float(loss))
     # parameters stay float32 (mixed precision): only the compute is bfloat16
     assert model.head.inp.kernel[...].dtype == jnp.float32
+
+
+def test_running_target_stats_are_set_by_the_train_step_not_by_adam():
+    """The running RMS of the target: Adam (with weight decay) leaves it alone, the train step
+    writes the loss's bias-corrected EMA into it, and it scales what the head generates."""
+    from exumi_jax.training.state import set_running_stats
+    from exumi_jax.training.step import make_train_step
+
+    cfg = tiny_cfg()
+    bind, before, after, batch = _trained(cfg, updates=3)
+    assert _unchanged(before["running"], after["running"])  # no gradient update, no decay
+    assert float(bind(before).target_scale()) == 1.0  # nothing seen yet
+    # one train step: weight (1 - m), sq = (1 - m) * mean square -> the scale is the batch RMS
+    model = TPP(cfg, rngs=nnx.Rngs(0))
+    graphdef, template, rest = nnx.split(model, nnx.Param, ...)
+    tx = make_optimizer(OptimConfig(warmup_steps=1), nnx.to_pure_dict(template))
+    _, _, state = init_state(model, tx, seed=0)
+    step = make_train_step(ModelBinder(graphdef, template, rest), tx, 0.9)
+    m = model
+    mean_h, _ = m._encode_frames(batch["tactile_history"])
+    mean_f, _ = m._encode_frames(batch["tactile_future"])
+    rms = float(jnp.sqrt(jnp.mean(jnp.square(mean_f - mean_h[:, 3:4]))))
+    state, metrics = step(state, batch)
+    assert "running/sq" not in metrics and float(metrics["target_rms"]) == 1.0
+    scale = float(ModelBinder(graphdef, template, rest)(state["params"]).target_scale())
+    assert scale == pytest.approx(rms, rel=1e-4)
+    with pytest.raises(KeyError, match="running statistics"):
+        set_running_stats({"running": {"sq": jnp.zeros(())}}, {"running/other": jnp.ones(())})
+
+
+def test_zero_change_is_exactly_persistence_and_absolute_target_is_not():
+    """With the pixel residual a zero latent change decodes to the current frame whatever the
+    VAE; the absolute target decodes through the VAE (its reconstruction error included)."""
+    batch = make_batch(seed=5)
+    cur = batch["tactile_history"][:, 3:4]
+    for target, residual in (("delta", True), ("absolute", False)):
+        m = TPP(tiny_cfg(target=target, pixel_residual=residual), rngs=nnx.Rngs(2))
+        z = m._encode_frames(batch["tactile_history"])[0][:, 3:4]
+        out = m.decode_prediction(jnp.repeat(z, 4, axis=1), z, cur)
+        same = np.allclose(out, jnp.repeat(cur, 4, axis=1), atol=1e-5)
+        assert same == residual
+    with pytest.raises(ValueError, match="pixel_residual needs target 'delta'"):
+        tiny_cfg(target="absolute", pixel_residual=True)

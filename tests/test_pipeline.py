@@ -241,7 +241,8 @@ def test_short_episodes_skipped_and_counted(play, caplog):
 
 def test_split_by_episode_is_deterministic_and_disjoint(play):
     a, b = split_episodes(32, seed=3), split_episodes(32, seed=3)
-    assert np.array_equal(a["val"], b["val"]) and len(a["val"]) == 2 and len(a["train"]) == 30
+    assert np.array_equal(a["val"], b["val"]) and len(a["val"]) == 4 and len(a["train"]) == 28
+    assert len(split_episodes(32, seed=3, val_every=16)["val"]) == 2
     assert not set(a["val"]) & set(a["train"])
     assert not np.array_equal(split_episodes(32, seed=4)["val"], a["val"])
     val = list(chunk_dataset(play, split="val", seed=0))

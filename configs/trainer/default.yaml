@@ -14,5 +14,5 @@ train_vae: true
 compute_dtype: float32
 adam_mu_dtype: float32  # bfloat16: Adam's first moment in bf16, 2 bytes/parameter less
 num_workers: 0
-eval_batches: 2
+eval_batches: 0  # 0 = the whole fixed validation set (256 chunks = 32 batches of 8 by default)
 eval_sample_steps: 10

@@ -12,5 +12,5 @@ ema_decay: 0.9
 train_vae: true
 compute_dtype: float32
 num_workers: 0
-eval_batches: 1
+eval_batches: 1  # a smoke test: one batch (0 = the whole fixed validation set)
 eval_sample_steps: 4

@@ -35,6 +35,7 @@ __all__ = [
     "relative_actions",
     "chunk_actions",
     "split_episodes",
+    "spread_order",
     "LOWDIM",
 ]
 
@@ -60,7 +61,14 @@ class ChunkConfig:
       share_threshold: per-pad share of active pixels above which a frame is active.
       reject_inactive: discard chunks with no active frame (rejection sampling).
       max_draws: candidate draws per sample before giving up (fail fast, never spin).
-      val_every: one episode in ``val_every`` goes to validation (15:1 = 16).
+      val_every: one episode in ``val_every`` goes to validation (7:1 = 8).
+      split_seed: seed of the train/val episode split and of the fixed validation chunks. It is
+        not the training seed: every run on the same dataset and config validates on the same
+        chunks, so their val metrics compare.
+      val_chunks: how many fixed validation chunks, shared out evenly over the validation
+        episodes and evenly spaced among the chunks each accepts (fewer only when they do not
+        hold that many); 0 = every non-overlapping one (one chunk span apart). A total, not a
+        per-episode count, so an eval costs the same on a larger dataset.
     """
 
     tactile_stride: int = 3
@@ -69,7 +77,9 @@ class ChunkConfig:
     share_threshold: float = 0.01
     reject_inactive: bool = True
     max_draws: int = 200
-    val_every: int = 16
+    val_every: int = 8
+    split_seed: int = 0
+    val_chunks: int = 256
 
     def __post_init__(self) -> None:
         if self.tactile_stride < 1 or self.action_stride < 1:
@@ -78,6 +88,10 @@ class ChunkConfig:
             raise ValueError("max_draws must be >= 1")
         if self.val_every < 2:
             raise ValueError("val_every must be >= 2")
+        for key in ("split_seed", "val_chunks"):
+            value = getattr(self, key)
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 0:
+                raise ValueError(f"{key} must be an integer >= 0, got {value!r}")
 
     @property
     def span(self) -> int:
@@ -89,13 +103,32 @@ class ChunkConfig:
         return (self.span - 1) // self.action_stride + 1
 
 
-def split_episodes(num_episodes: int, seed: int, val_every: int = 16) -> dict[str, np.ndarray]:
-    """Deterministic train/val split by episode (``val_every - 1`` : 1), sorted indices."""
+def split_episodes(num_episodes: int, seed: int, val_every: int = 8) -> dict[str, np.ndarray]:
+    """Deterministic train/val split by episode (``val_every - 1`` : 1), sorted indices.
+
+    ``seed`` is the split seed (:attr:`ChunkConfig.split_seed`), not the training seed."""
     if num_episodes < 1:
         raise ValueError("the dataset has no episodes")
     order = np.random.default_rng([seed, 0x5917]).permutation(num_episodes)
     n_val = 0 if num_episodes < 2 else max(1, int(round(num_episodes / val_every)))
     return {"val": np.sort(order[:n_val]), "train": np.sort(order[n_val:])}
+
+
+def spread_order(chunks: list[tuple[int, int]]) -> list[tuple[int, int]]:
+    """``(episode, start)`` chunks reordered so that neighbours differ: round robin over the
+    episodes (in their order), and within an episode of ``k`` chunks the order
+    ``0, s, 2 s, ... (mod k)`` with ``s`` the largest integer ``<= k / 2`` prime to ``k``. The shuffled-actions baseline gives each chunk its batch neighbour's actions, which
+    must be another episode's or far along the same one, not a chunk a few frames away."""
+    by_episode: dict[int, list[tuple[int, int]]] = {}
+    for chunk in chunks:
+        by_episode.setdefault(chunk[0], []).append(chunk)
+    spread = []
+    for items in by_episode.values():
+        k = len(items)
+        step = next((d for d in range(k // 2, 0, -1) if np.gcd(d, k) == 1), 1)
+        spread.append([items[(t * step) % k] for t in range(k)])
+    longest = max((len(items) for items in spread), default=0)
+    return [items[t] for t in range(longest) for items in spread if t < len(items)]
 
 
 def relative_actions(
@@ -269,4 +302,31 @@ class ChunkIndex:
             if st >= next_free and (self.active[j] or not self.cfg.reject_inactive):
                 out.append((e, st))
                 next_free = st + self.cfg.span
+        return out
+
+    def spaced_chunks(self, total: int) -> list[tuple[int, int]]:
+        """``total`` chunks (for validation), ``[(episode, start), ...]`` in (episode, start)
+        order; 0 = :meth:`fixed_chunks`. No randomness: a function of the index alone.
+
+        The total is shared out as evenly as the episodes allow (an episode with fewer accepted
+        candidates gives all it has and the others take up the rest); within an episode the
+        ``k`` picked of its ``n`` accepted candidates (active ones, or all with
+        ``reject_inactive`` off) are numbers ``floor((i + 0.5) n / k)``, ``i < k``: distinct,
+        evenly spaced and centred."""
+        if total < 0:
+            raise ValueError(f"val_chunks must be >= 0, got {total}")
+        if total == 0:
+            return self.fixed_chunks()
+        accepted = self.active if self.cfg.reject_inactive else np.ones(len(self), bool)
+        episodes = list(dict.fromkeys(self.episode.tolist()))  # index order (sorted)
+        starts = {e: self.start[(self.episode == e) & accepted] for e in episodes}
+        share, left = {}, total
+        for i, e in enumerate(sorted(episodes, key=lambda e: (len(starts[e]), e))):
+            share[e] = min(len(starts[e]), -(-left // (len(episodes) - i)))
+            left -= share[e]
+        out = []
+        for e in episodes:
+            n, k = len(starts[e]), share[e]
+            picks = ((np.arange(k) + 0.5) * n / k).astype(np.int64) if k else []
+            out.extend((int(e), int(starts[e][j])) for j in picks)
         return out

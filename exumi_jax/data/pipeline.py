@@ -7,11 +7,19 @@
     it = iter(loader); batch = next(it); state = it.get_state()   # -> the training checkpoint
 
 ``chunk_dataset``, ``make_loader`` and ``pipeline_info`` are one-call shorthands that build a
-``ChunkSource`` each. Sample ``i`` of epoch ``e`` is a pure function of ``(seed, e, i)``: chunk
-choice (with rejection of chunks none of whose returned frames is active), history draws and
-augmentation.
+``ChunkSource`` each. Train sample ``i`` of epoch ``e`` is a pure function of ``(seed, e, i)``:
+chunk choice (with rejection of chunks none of whose returned frames is active), history draws
+and augmentation.
 That makes the output independent of the number of workers, lets each JAX process read a
 disjoint slice of the sample indices, and makes a restored iterator continue exactly.
+
+The validation set is fixed and does not depend on the training seed: the episode split and the
+val chunks (``val_chunks`` accepted chunks shared out evenly over the val episodes and evenly
+spaced within each, their history frames drawn once from ``split_seed``, no augmentation) are
+functions of the dataset and the config only, so every run, seed and eval sees the same chunks
+in the same order (round robin over the val episodes, so batch neighbours differ). The val
+loader pads its last batch with copies of the first chunks, flagged ``valid = False``, so no
+chunk is dropped and every batch has the same shape.
 
 Sample keys (float images in [0, 1], or [-1, 1] with ``value_range="symmetric"``):
 
@@ -24,6 +32,7 @@ Sample keys (float images in [0, 1], or [-1, 1] with ``value_range="symmetric"``
 | ``frame_indices`` | (8,) int32 | episode frame index of each history and future frame |
 | ``episode``, ``start`` | () int32 | where the chunk comes from |
 | ``draws`` | () int32 | candidate draws rejection sampling needed |
+| ``valid`` | () bool | False on the padding of the val loader's last batch (count nothing) |
 """
 
 from __future__ import annotations
@@ -45,6 +54,7 @@ from exumi_jax.data.chunks import (
     NoActiveChunksError,
     chunk_actions,
     split_episodes,
+    spread_order,
 )
 from exumi_jax.data.stats import ActionNormalizer, StatsCache, action_stats, frame_activity
 from exumi_jax.data.store import DatasetStore, open_dataset
@@ -116,6 +126,11 @@ class ChunkSampler:
 
     Picklable: worker processes reopen the store lazily from its path (without re-listing its
     chunks: the source checked them when it opened the store).
+
+    ``fixed`` (validation) lists the chunks to return, index ``i`` -> ``fixed[i % len]``: as
+    ``(episode, start, frames)`` (frames drawn once, as :class:`ChunkSource` does) or
+    ``(episode, start)`` (history drawn from :meth:`rng`). Index ``i >= epoch_len`` is padding
+    (``valid`` False).
     """
 
     def __init__(
@@ -127,7 +142,7 @@ class ChunkSampler:
         split: str,
         normalizer: ActionNormalizer,
         epoch_len: int,
-        fixed: list[tuple[int, int]] | None = None,
+        fixed: list[tuple[int, int]] | list[tuple[int, int, np.ndarray]] | None = None,
     ):
         self.path, self.index, self.cfg, self.seed, self.split = path, index, cfg, seed, split
         self.normalizer, self.epoch_len, self.fixed = normalizer, epoch_len, fixed
@@ -157,8 +172,10 @@ class ChunkSampler:
         ds = self._open()
         rng = self.rng(global_index)
         if self.fixed is not None:
-            episode, start = self.fixed[int(global_index) % len(self.fixed)]
-            frames, draws = self.index.frames_for(episode, start, rng), 1
+            chunk = self.fixed[int(global_index) % len(self.fixed)]
+            episode, start = chunk[0], chunk[1]
+            frames = chunk[2] if len(chunk) > 2 else self.index.frames_for(episode, start, rng)
+            draws = 1
         else:
             episode, start, frames, draws = self.index.draw(rng)
         cfg = self.cfg
@@ -184,6 +201,7 @@ class ChunkSampler:
             "episode": np.int32(episode),
             "start": np.int32(start),
             "draws": np.int32(draws),
+            "valid": np.bool_(self.fixed is None or int(global_index) < self.epoch_len),
         }
 
 
@@ -194,6 +212,9 @@ class ChunkSource:
     activity and the train-split action statistics once, and builds each split's chunk index
     once; :meth:`info`, :meth:`dataset` and :meth:`loader` share them. The dataset is only ever
     read.
+
+    ``seed`` (the training seed) drives the train samples only. The episode split, the action
+    statistics and the validation chunks (:meth:`val_chunks`) come from ``cfg.split_seed``.
     """
 
     def __init__(
@@ -215,9 +236,10 @@ class ChunkSource:
         self.cache = StatsCache(self.store, cache_dir)
         shares = frame_activity(self.store, self.cfg.pixel_threshold, cache=self.cache)
         self.active = (shares > self.cfg.share_threshold).any(axis=1)
-        self.splits = split_episodes(self.store.num_episodes, seed, self.cfg.val_every)
+        split_seed = self.cfg.split_seed
+        self.splits = split_episodes(self.store.num_episodes, split_seed, self.cfg.val_every)
         self.normalizer = (
-            action_stats(self.store, seed, self.cfg, cache=self.cache)
+            action_stats(self.store, split_seed, self.cfg, cache=self.cache)
             if self.cfg.normalize_actions
             else ActionNormalizer.identity()
         )
@@ -249,11 +271,27 @@ class ChunkSource:
             index.check_sampleable(where)
             args = (self.path, index, cfg, self.seed, split, self.normalizer)
             if split == "val":
-                fixed = index.fixed_chunks()
+                fixed = self._fixed_val_chunks(index)
                 self._samplers[split] = ChunkSampler(*args, len(fixed), fixed)
             else:
                 self._samplers[split] = ChunkSampler(*args, cfg.samples_per_epoch or len(index))
         return self._samplers[split]
+
+    def _fixed_val_chunks(self, index: ChunkIndex) -> list[tuple[int, int, np.ndarray]]:
+        """The validation chunks with their frames: ``cfg.val_chunks`` evenly spaced accepted
+        chunks (:meth:`ChunkIndex.spaced_chunks`) in :func:`spread_order` (batch neighbours
+        from different episodes), the history of each drawn from ``(split_seed, episode,
+        start)`` alone (not its position, not the training seed)."""
+        cfg = self.cfg
+        out = []
+        for episode, start in spread_order(index.spaced_chunks(cfg.val_chunks)):
+            rng = np.random.default_rng([cfg.split_seed, 0x7A1, episode, start])
+            out.append((episode, start, index.frames_for(episode, start, rng)))
+        return out
+
+    def val_chunks(self) -> list[tuple[int, int, np.ndarray]]:
+        """The fixed validation set, in loader order: ``[(episode, start, frames (8,)), ...]``."""
+        return list(self.sampler("val").fixed)
 
     def info(self, split: str = "train") -> dict:
         """What the pipeline sees: candidates, active chunks, acceptance rate, skipped episodes."""
@@ -271,7 +309,7 @@ class ChunkSource:
         }
 
     def dataset(self, split: str = "train") -> grain.MapDataset:
-        """Unbatched samples of one epoch (train) or the fixed validation chunks (val)."""
+        """Unbatched samples of one epoch (train) or the fixed validation chunks (val, unpadded)."""
         sampler = self.sampler(split)
         return grain.MapDataset.range(sampler.epoch_len).map_with_index(sampler)
 
@@ -285,11 +323,15 @@ class ChunkSource:
         shard_count: int | None = None,
         prefetch_buffer: int = 4,
     ) -> grain.IterDataset:
-        """Batched loader (drop remainder): an ``IterDataset`` with a checkpointable iterator.
+        """Batched loader: an ``IterDataset`` with a checkpointable iterator.
 
-        Train repeats forever by default (``num_epochs=None``); val runs once over its fixed
-        chunks. Each JAX process reads a disjoint slice of the sample indices (``shard_index``
-        of ``shard_count``, default ``jax.process_index()`` of ``jax.process_count()``).
+        Train repeats forever by default (``num_epochs=None``) and drops a last partial batch.
+        Val runs once over its fixed chunks, the same batches in the same order on every
+        iteration; its last batch is padded to ``batch_size`` (every process the same number
+        of batches) with copies of the first chunks flagged ``valid = False``, so no chunk is
+        dropped and none counts twice. Each JAX process reads a disjoint slice of the sample
+        indices (``shard_index`` of ``shard_count``, default ``jax.process_index()`` of
+        ``jax.process_count()``).
         """
         if batch_size < 1:
             raise ValueError("batch_size must be >= 1")
@@ -300,9 +342,12 @@ class ChunkSource:
             shard_index, shard_count = jax.process_index(), jax.process_count()
         if not 0 <= shard_index < shard_count:
             raise ValueError(f"shard_index {shard_index} not in [0, {shard_count})")
-        epochs = num_epochs if split == "train" else 1
-        ds = grain.MapDataset.range(sampler.epoch_len)
-        ds = ds.repeat(epochs) if epochs != 1 else ds
+        if split == "train":
+            ds = grain.MapDataset.range(sampler.epoch_len)
+            ds = ds.repeat(num_epochs) if num_epochs != 1 else ds
+        else:  # padded to whole batches on every process: indices >= epoch_len are padding
+            per_step = batch_size * shard_count
+            ds = grain.MapDataset.range(-(-sampler.epoch_len // per_step) * per_step)
         ds = ds.map_with_index(sampler)
         ds = ds[shard_index::shard_count]
         ds = ds.batch(batch_size, drop_remainder=True)

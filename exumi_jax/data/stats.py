@@ -6,9 +6,10 @@
   alike. The share is computed per pad (left and right halves of the combined image); a frame is
   active when either pad's share exceeds the share threshold.
 - **Action statistics**: mean and std of the training chunks' relative actions (a
-  deterministic sample of the *train split*), as :class:`ActionNormalizer`. The training
-  checkpoint stores them again, so a model carries the normalization it was trained with (as
-  octo does). The rot6d dimensions are left as they are (already in [-1, 1]), as in UMI.
+  deterministic sample of the *train split*, drawn from the split seed), as
+  :class:`ActionNormalizer`. The training checkpoint stores them again, so a model carries the
+  normalization it was trained with (as octo does). The rot6d dimensions are left as they are
+  (already in [-1, 1]), as in UMI.
 
 Both are cached under ``<cache root>/stats/<dataset identity>/`` (``$EXUMI_CACHE`` or
 ``~/.cache/exumi_jax``), never inside the dataset: training opens the dataset read-only, so
@@ -208,6 +209,10 @@ def action_stats(
     ds: DatasetStore, seed: int, cfg: ChunkConfig, cache: StatsCache | None = None
 ) -> ActionNormalizer:
     """Train-split action statistics of the chunks ``cfg`` cuts, from the cache or computed once.
+
+    ``seed`` is the split seed (:class:`~exumi_jax.data.pipeline.ChunkSource` passes
+    ``cfg.split_seed``): it picks the train split and the sampled chunks, so the statistics,
+    like the split and the validation set, do not depend on the training seed.
 
     Raises :class:`~exumi_jax.data.store.NonFiniteValueError` (naming key, episode and frame)
     when a pose or width is not finite; non-finite statistics are never cached.

@@ -28,6 +28,14 @@ class DiffusionConfig:
     train_steps: int = 1000
     sample_steps: int = 10
     remat: bool = False
+    # what the head outputs: "v" (Salimans & Ho's velocity sqrt(ab) eps - sqrt(1 - ab) x0, whose
+    # clean estimate stays bounded at high noise, where the condition decides everything) or
+    # "eps" (the noise, DDPM's parametrisation)
+    prediction: str = "v"
+
+    def __post_init__(self) -> None:
+        if self.prediction not in ("v", "eps"):
+            raise ValueError(f"diffusion.prediction must be 'v' or 'eps', got {self.prediction!r}")
 
 
 class CosineSchedule:
@@ -54,6 +62,21 @@ class CosineSchedule:
         """The one-step clean estimate ``(x_t - sqrt(1 - ab) eps) / sqrt(ab)``."""
         ab = self.ab(t).reshape((-1,) + (1,) * (x_t.ndim - 1))
         return (x_t - jnp.sqrt(1.0 - ab) * eps) / jnp.sqrt(ab)
+
+    def velocity(self, x0: jax.Array, t: jax.Array, noise: jax.Array) -> jax.Array:
+        """The v target ``sqrt(ab) noise - sqrt(1 - ab) x0``."""
+        ab = self.ab(t).reshape((-1,) + (1,) * (x0.ndim - 1))
+        return jnp.sqrt(ab) * noise - jnp.sqrt(1.0 - ab) * x0
+
+    def split(
+        self, x_t: jax.Array, t: jax.Array, out: jax.Array, prediction: str
+    ) -> tuple[jax.Array, jax.Array]:
+        """A head's output -> ``(x0 estimate, eps estimate)`` at ``x_t``, step ``t (B,)``."""
+        if prediction == "eps":
+            return self.predict_x0(x_t, t, out), out
+        ab = self.ab(t).reshape((-1,) + (1,) * (x_t.ndim - 1))
+        a, s = jnp.sqrt(ab), jnp.sqrt(1.0 - ab)
+        return a * x_t - s * out, s * x_t + a * out
 
 
 class DenoiserMLP(nnx.Module):
@@ -98,28 +121,34 @@ class DenoiserMLP(nnx.Module):
 
 
 def ddim_sample(
-    eps_fn: Callable[[jax.Array, jax.Array], jax.Array],
+    model_fn: Callable[[jax.Array, jax.Array], jax.Array],
     schedule: CosineSchedule,
     shape: tuple[int, ...],
     key: jax.Array,
     steps: int,
     clip: float | None = None,
+    temperature: float = 1.0,
+    prediction: str = "eps",
 ) -> jax.Array:
-    """Deterministic DDIM (eta = 0) from pure noise in ``steps`` steps, as a ``lax.scan``.
+    """Deterministic DDIM (eta = 0) in ``steps`` steps, as a ``lax.scan``, from noise
+    ``temperature * N(0, I)``.
 
-    ``eps_fn(x_t, t)`` with ``t (B,)`` int; returns ``x_0`` of ``shape``.
+    ``model_fn(x_t, t)`` with ``t (B,)`` int returns the head's output (``prediction``: "eps"
+    or "v"); returns ``x_0`` of ``shape``. DDIM is an ODE that maps the noise to a sample;
+    ``temperature=0`` starts it at the noise's mean, which it maps to the centre of the
+    conditional distribution (exactly its mean when that is Gaussian): a point prediction,
+    without the spread of a random sample.
     """
     ts = jnp.linspace(schedule.steps - 1, 0, steps).round().astype(jnp.int32)
     t_next = jnp.concatenate([ts[1:], jnp.array([-1], jnp.int32)])
-    x = jax.random.normal(key, shape)
+    x = temperature * jax.random.normal(key, shape)
     b = shape[0]
 
     def step(x, pair):
         t, tn = pair
         tb = jnp.full((b,), t, jnp.int32)
-        eps = eps_fn(x, tb)
+        x0, eps = schedule.split(x, tb, model_fn(x, tb), prediction)
         ab = schedule.alpha_bar[t]
-        x0 = (x - jnp.sqrt(1 - ab) * eps) / jnp.sqrt(ab)
         if clip is not None:
             x0 = jnp.clip(x0, -clip, clip)
             eps = (x - jnp.sqrt(ab) * x0) / jnp.sqrt(1 - ab)

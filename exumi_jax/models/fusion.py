@@ -43,6 +43,11 @@ class FusionConfig:
     max_mask_ratio: float = 0.5
     max_offset: int = 64
     remat: bool = False
+    # each future query starts from the encoder's output at the same patch of the current frame
+    # plus the mean of its action outputs (projected): without it the queries reach the actions
+    # only through attention diluted over every history token, and on a disc the actions move
+    # the decoder output changed by 1 % when the actions were shuffled (issue #13)
+    query_skip: bool = True
 
 
 def _init(shape, rngs: nnx.Rngs) -> nnx.Param:
@@ -81,6 +86,9 @@ class FusionTransformer(nnx.Module):
         self.decoder = BlockStack(block, cfg.decoder_depth, rngs=rngs, remat=cfg.remat)
         self.enc_norm = nnx.LayerNorm(d, rngs=rngs, dtype=dtype)
         self.out_norm = nnx.LayerNorm(d, rngs=rngs, dtype=dtype)
+        if cfg.query_skip:
+            self.skip_current = nnx.Linear(d, d, rngs=rngs, dtype=dtype)
+            self.skip_actions = nnx.Linear(d, d, rngs=rngs, dtype=dtype)
 
     def _time(self, offsets: jax.Array) -> jax.Array:
         """``(B, T)`` frame offsets -> ``(B, T, D)`` learned temporal embeddings."""
@@ -134,10 +142,18 @@ class FusionTransformer(nnx.Module):
         x = jnp.concatenate([r, h, a], axis=1)
         return self.enc_norm(self.encoder(x))
 
-    def decode(self, enc: jax.Array, future_offsets: jax.Array) -> jax.Array:
-        """Conditioning ``(B, T_f N, D)`` for every future token."""
+    def decode(
+        self, enc: jax.Array, future_offsets: jax.Array, history_frames: int = 4
+    ) -> jax.Array:
+        """Conditioning ``(B, T_f N, D)`` for every future token, from the encoder tokens
+        ``[rgb, history (history_frames N), actions]``."""
         b, tf = future_offsets.shape
         q = self.query[...] + self.spatial[...][None, None] + self._time(future_offsets)[:, :, None]
+        if self.cfg.query_skip:
+            n, start = self.n, 1 + (history_frames - 1) * self.n
+            current = self.skip_current(enc[:, start : start + n])  # (B, N, D)
+            actions = self.skip_actions(jnp.mean(enc[:, 1 + history_frames * n :], axis=1))
+            q = q + current[:, None] + actions[:, None, None]
         q = q.reshape(b, tf * self.n, -1) + self.type_emb[...][3]
         x = jnp.concatenate([enc, q], axis=1)
         return self.out_norm(self.decoder(x)[:, enc.shape[1] :])

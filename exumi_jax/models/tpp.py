@@ -7,13 +7,23 @@ Batch (from :mod:`exumi_jax.data.pipeline`; images in [0, 1]):
   ``tactile_history (B, 4, H, W, 3)``, ``tactile_future (B, 4, H, W, 3)``, ``actions (B, A, 10)``,
   ``rgb (B, H', W', 3)``, ``frame_indices (B, 8)`` (history then future frame of the episode).
 
+What the diffusion head generates (``target``, default ``"delta"``): the 4 future latents
+(posterior means) *minus the current frame's latent*, divided by a running RMS of that change
+(``normalize_target``: LDM's latent scaling, tracked as a statistic because the VAE trains
+jointly). A prediction is decoded as the current frame plus ``D(z_c + delta) - D(z_c)``
+(``pixel_residual``): a zero change is exactly persistence, and the VAE's reconstruction error
+cancels instead of putting a floor under every prediction (issue #13's diagnosis: with absolute
+latents a jointly trained VAE reconstructed the *true* future worse than persistence). Without
+history (the ``no_history`` ablation) there is no current frame: the absolute latents are the
+target.
+
 Losses (weights in :class:`TPPConfig`):
-  - ``diffusion``: epsilon MSE on the future latent tokens (posterior means) at a random noise
-    level;
+  - ``diffusion``: MSE of the head's v (default) or epsilon output on the (scaled) future
+    target tokens at a random noise level;
   - ``recon``: pixel MSE between decoded predictions and the true future frames. The prediction
-    is the *one-step clean-latent estimate* ``x0 = (x_t - sqrt(1 - ab) eps) / sqrt(ab)`` at the
-    sampled noise level (clipped), weighted per sample by ``ab`` so that hopeless high-noise
-    estimates do not dominate; it back-propagates into the head, the transformer, and the VAE
+    is the decoded *one-step clean estimate* of ``x0`` (``schedule.split``) at the
+    sampled noise level (clipped; with ``diffusion.prediction = "eps"`` weighted per sample by
+    ``ab`` so that hopeless high-noise estimates do not dominate); it back-propagates into the head, the transformer, and the VAE
     decoder, and costs one decoder pass instead of a full sampler run;
     (``recon_frames`` random future frames per step, 0 = all 4: at 224 x 224 the decoder
     dominates the step);
@@ -36,7 +46,7 @@ from exumi_jax.models.fusion import FusionConfig, FusionTransformer
 from exumi_jax.models.layers import scan_frames
 from exumi_jax.models.vae import VAE, VAEConfig, kl_divergence
 
-__all__ = ["TPPArchitecture", "TPPConfig", "TPP", "RGBEncoder"]
+__all__ = ["TPPArchitecture", "TPPConfig", "TPP", "RGBEncoder", "TargetStats"]
 
 
 @dataclass
@@ -57,12 +67,30 @@ class TPPArchitecture:
     x0_clip: float = 6.0
     vae_recon_frames: int = 2  # history frames per sample the VAE reconstructs per step; 0 = all 4
     recon_frames: int = 0  # future frames per sample in the pixel loss per step; 0 = all 4
+    # what the diffusion head generates (see the module docstring): "delta" = the future latents
+    # minus the current frame's latent, "absolute" = the future latents themselves
+    target: str = "delta"
+    # decoded prediction = current frame + D(z_c + delta) - D(z_c), so that a zero delta is
+    # exactly persistence whatever the VAE's reconstruction error (needs target "delta")
+    pixel_residual: bool = True
+    # divide the target by a running RMS of itself (LDM's latent scaling, tracked because the
+    # VAE trains jointly): the noise schedule then sees unit-scale data
+    normalize_target: bool = True
+    target_rms_momentum: float = 0.99
 
     def __post_init__(self) -> None:
         f = self.vae.downsample * self.fusion.patch_size
         if self.resolution % f:
             raise ValueError(
                 f"resolution {self.resolution} must be divisible by VAE downsample x patch = {f}"
+            )
+        if self.target not in ("delta", "absolute"):
+            raise ValueError(f"target must be 'delta' or 'absolute', got {self.target!r}")
+        if self.pixel_residual and self.target != "delta":
+            raise ValueError("pixel_residual needs target 'delta'")
+        if not 0.0 <= self.target_rms_momentum < 1.0:
+            raise ValueError(
+                f"target_rms_momentum must be in [0, 1), got {self.target_rms_momentum}"
             )
 
 
@@ -76,6 +104,17 @@ class TPPConfig(TPPArchitecture):
     use_action: bool = True
     use_rgb: bool = True
     train_vae: bool = True
+
+
+class TargetStats(nnx.Module):
+    """Running statistics of the diffusion target, kept with the parameters (saved, EMA'd) under
+    the name ``running``: the optimizer leaves them alone and the train step sets each from the
+    loss's ``running/<name>`` metric (see ``training.state``). A bias-corrected EMA of the
+    target's mean square (Adam-style: ``sq / weight``)."""
+
+    def __init__(self):
+        self.sq = nnx.Param(jnp.zeros(()))
+        self.weight = nnx.Param(jnp.zeros(()))
 
 
 class RGBEncoder(nnx.Module):
@@ -119,6 +158,7 @@ class TPP(nnx.Module):
         )
         self.head = DenoiserMLP(self.token_dim, d, cfg.diffusion, rngs=rngs, dtype=dtype)
         self.schedule = CosineSchedule(cfg.diffusion.train_steps)
+        self.running = TargetStats()
 
     # ------------------------------------------------------------------ tokens
     def to_tokens(self, z: jax.Array) -> jax.Array:
@@ -166,6 +206,48 @@ class TPP(nnx.Module):
         )
         return self.fusion.decode(enc, f_off)
 
+    # ------------------------------------------------------------------ targets
+    @property
+    def residual(self) -> bool:
+        """Whether the target is relative to the current frame (never without history: the
+        current frame is part of it)."""
+        return self.cfg.target == "delta" and self.cfg.use_history
+
+    def target_scale(self) -> jax.Array:
+        """The running RMS of the raw target (1 before any step or with normalisation off)."""
+        if not self.cfg.normalize_target:
+            return jnp.ones(())
+        w = self.running.weight[...]
+        ms = jnp.where(w > 0, self.running.sq[...] / jnp.maximum(w, 1e-12), 1.0)
+        return jax.lax.stop_gradient(jnp.sqrt(jnp.maximum(ms, 1e-12)))
+
+    def _running_target_stats(self, raw: jax.Array) -> dict[str, jax.Array]:
+        """New values of the running statistics after a batch of raw targets."""
+        m = self.cfg.target_rms_momentum
+        ms = jax.lax.stop_gradient(jnp.mean(jnp.square(raw)))
+        return {
+            "running/sq": m * self.running.sq[...] + (1 - m) * ms,
+            "running/weight": m * self.running.weight[...] + (1 - m),
+        }
+
+    def latents_to_target(self, z_future: jax.Array, z_current: jax.Array) -> jax.Array:
+        """Future latents ``(B, 4, h, w, C)`` -> the raw (unscaled) diffusion target."""
+        return z_future - z_current if self.residual else z_future
+
+    def target_to_latents(self, target: jax.Array, z_current: jax.Array) -> jax.Array:
+        return target + z_current if self.residual else target
+
+    def decode_prediction(
+        self, z_future: jax.Array, z_current: jax.Array, current: jax.Array
+    ) -> jax.Array:
+        """Predicted future latents ``(B, T, h, w, C)`` -> frames ``(B, T, H, W, 3)``: decoded,
+        or with ``pixel_residual`` the current frame ``(B, 1, H, W, 3)`` plus the decoded change
+        ``D(z_future) - D(z_current)``, so that the VAE's reconstruction error cancels."""
+        decoded = self._decode_frames(z_future)
+        if not (self.cfg.pixel_residual and self.residual):
+            return decoded
+        return current + decoded - self._decode_frames(z_current)
+
     # ------------------------------------------------------------------ training
     def loss(
         self, batch: dict[str, jax.Array], key: jax.Array
@@ -189,21 +271,31 @@ class TPP(nnx.Module):
             rearrange(logvar_h, "b t h w c -> (b t) h w c"),
         )
         # the target is the posterior *mean*: the jointly trained VAE starts with a posterior std
-        # near 1, and a sampled target would be mostly the VAE's own noise
-        x0 = self.to_tokens(mean_f)
+        # near 1, and a sampled target would be mostly the VAE's own noise. The current frame's
+        # latent is a constant here too: a target the encoder could shrink would be a shortcut
+        z_cur = jax.lax.stop_gradient(mean_h[:, 3:4])
+        raw = self.latents_to_target(mean_f, z_cur)
+        scale = self.target_scale()
+        x0 = self.to_tokens(raw / scale)
         cond = self._condition(self.to_tokens(mean_h), batch, k_mask)
         b = x0.shape[0]
         t = jax.random.randint(k_t, (b,), 0, cfg.diffusion.train_steps)
         noise = jax.random.normal(k_noise, x0.shape)
         x_t = self.schedule.q_sample(x0, t, noise)
-        eps = self.head(x_t, t, cond)
-        diffusion = jnp.mean(jnp.square(eps - noise))
-        x0_hat = jnp.clip(self.schedule.predict_x0(x_t, t, eps), -cfg.x0_clip, cfg.x0_clip)
+        out = self.head(x_t, t, cond)
+        pred_type = cfg.diffusion.prediction
+        goal = noise if pred_type == "eps" else self.schedule.velocity(x0, t, noise)
+        diffusion = jnp.mean(jnp.square(out - goal))
+        x0_hat, _ = self.schedule.split(x_t, t, out, pred_type)
+        x0_hat = jnp.clip(x0_hat, -cfg.x0_clip, cfg.x0_clip)
         nr = cfg.recon_frames if 0 < cfg.recon_frames < 4 else 4
         fr = jax.random.permutation(k_rec, 4)[:nr]
-        pred = self._decode_frames(self.from_tokens(x0_hat, 4)[:, fr])
+        z_hat = self.target_to_latents(self.from_tokens(x0_hat, 4)[:, fr] * scale, z_cur)
+        pred = self.decode_prediction(z_hat, z_cur, hist[:, 3:4])
         per_sample = jnp.mean(jnp.square(pred - fut[:, fr]), axis=(1, 2, 3, 4))
-        w = self.schedule.ab(t)
+        # eps: weight by ab, the high-noise estimates divide by sqrt(ab) ~ 0 and are hopeless;
+        # v: the estimate is bounded, and at high noise it is the condition's best guess
+        w = self.schedule.ab(t) if pred_type == "eps" else jnp.ones_like(per_sample)
         recon = jnp.sum(w * per_sample) / jnp.maximum(jnp.sum(w), 1e-6)
         total = (
             cfg.diffusion_weight * diffusion
@@ -217,14 +309,22 @@ class TPP(nnx.Module):
             "recon": recon,
             "vae_recon": vae_recon,
             "kl": kl,
+            "target_rms": scale,
+            **self._running_target_stats(raw),
         }
 
     # ------------------------------------------------------------------ inference
     def predict(
-        self, batch: dict[str, jax.Array], key: jax.Array, steps: int | None = None
+        self,
+        batch: dict[str, jax.Array],
+        key: jax.Array,
+        steps: int | None = None,
+        temperature: float = 1.0,
     ) -> jax.Array:
-        """Future tactile frames ``(B, 4, H, W, 3)`` in [0, 1] by DDIM in ``steps`` steps."""
-        mean, _ = self._encode_frames(batch["tactile_history"])
+        """Future tactile frames ``(B, 4, H, W, 3)`` in [0, 1] by DDIM in ``steps`` steps: a
+        sample, or with ``temperature=0`` the point prediction (see ``ddim_sample``)."""
+        hist = batch["tactile_history"]
+        mean, _ = self._encode_frames(hist)
         cond = self._condition(self.to_tokens(mean), batch)
         shape = (mean.shape[0], 4 * self.tokens_per_frame, self.token_dim)
         steps = steps or self.cfg.diffusion.sample_steps
@@ -235,8 +335,12 @@ class TPP(nnx.Module):
             key,
             steps,
             clip=self.cfg.x0_clip,
+            temperature=temperature,
+            prediction=self.cfg.diffusion.prediction,
         )
-        return jnp.clip(self._decode_frames(self.from_tokens(tokens, 4)), 0.0, 1.0)
+        z_cur = mean[:, 3:4]
+        z = self.target_to_latents(self.from_tokens(tokens, 4) * self.target_scale(), z_cur)
+        return jnp.clip(self.decode_prediction(z, z_cur, hist[:, 3:4]), 0.0, 1.0)
 
     def encode_tactile(
         self,

@@ -116,7 +116,7 @@ class TrainerConfig:
     adam_mu_dtype: str = "float32"  # "bfloat16": Adam's first moment in bf16 (-2 bytes/param)
     num_workers: int = 0
     num_devices: int = 0  # 0 = all local devices
-    eval_batches: int = 2
+    eval_batches: int = 0  # 0 = the whole fixed validation set
     eval_sample_steps: int = 10
     keep_checkpoints: int = 3
 

@@ -2,15 +2,23 @@
 
 Every eval reports, over the validation chunks (images in [0, 1], pixel MSE):
 
-- ``val/mse``: DDIM predictions of the 4 future frames;
+- ``val/mse``: the model's point prediction of the 4 future frames (DDIM from the noise's mean,
+  ``temperature=0``: the centre of its predicted distribution, what a point metric should score);
 - ``val/mse_shuffled_actions``: the same with each chunk's actions taken from another chunk of
-  the batch (same sampling key): how much the model uses the actions;
+  the batch: how much the model uses the actions;
+- ``val/mse_sample``: one random DDIM sample per chunk (``temperature=1``). A perfect sampler
+  scores the point prediction's error plus the spread of the true futures, so a sample can lose
+  to persistence where the point prediction wins;
 - ``val/mse_persistence``: the current frame (last history step) repeated 4 times, the
   do-nothing baseline a model must beat;
 - ``val/mse_mean_frame``: the per-pixel mean of all evaluated future frames (the best constant
   image for these chunks);
 - ``val/mse_per_step``: ``val/mse`` for t+1 .. t+4 (a list);
 - ``val/chunks``: how many chunks were evaluated.
+
+A host batch may carry ``valid`` ``(B,)`` bool (the val loader pads its last batch with it
+False): the rows it marks False are predicted with the rest (same shapes, one compiled
+program) but count in no metric.
 """
 
 from __future__ import annotations
@@ -77,23 +85,38 @@ def evaluate_predictions(
     batches: Iterable[tuple[dict[str, np.ndarray], dict[str, jax.Array]]],
     key: jax.Array,
     max_batches: int | None = None,
+    sample: Callable[[Any, dict, jax.Array], jax.Array] | None = None,
 ) -> tuple[dict[str, Any], tuple | None]:
     """Metrics of the module docstring over ``(host batch, device batch)`` pairs, and a panel
-    ``(pred, true, history)`` of the first batch for plotting."""
+    ``(pred, true, history)`` of the first batch for plotting. ``predict`` gives the point
+    prediction, ``sample`` (optional) a random sample; both ``(params, batch, key) -> (B, 4, H,
+    W, C)``."""
     acc = ErrorAccumulator()
     panel = None
     for b, (host, batch) in enumerate(batches):
         if max_batches is not None and b >= max_batches:
             break
         k = jax.random.fold_in(key, b)
-        pred = np.asarray(predict(params, batch, k))
         shuffled = dict(batch, actions=jnp.roll(batch["actions"], 1, axis=0))
-        pred_s = np.asarray(predict(params, shuffled, k))
+        preds = {
+            "mse": predict(params, batch, k),
+            "mse_shuffled_actions": predict(params, shuffled, k),
+        }
+        if sample is not None:
+            preds["mse_sample"] = sample(params, batch, k)
+        preds = {name: np.asarray(p) for name, p in preds.items()}
         true = np.asarray(host["tactile_future"])
         history = np.asarray(host["tactile_history"])
+        if "valid" in host:  # padding rows of the last val batch count in no metric
+            keep = np.asarray(host["valid"], bool)
+            if not keep.any():
+                continue
+            preds = {name: p[keep] for name, p in preds.items()}
+            true, history = true[keep], history[keep]
+        pred = preds["mse"]
         acc.add_truth(true)
-        acc.add("mse", pred, true)
-        acc.add("mse_shuffled_actions", pred_s, true)
+        for name, p in preds.items():
+            acc.add(name, p, true)
         acc.add("mse_persistence", persistence(history, true.shape[1]), true)
         if panel is None:
             panel = (pred, true, history)
@@ -108,10 +131,20 @@ def beats_persistence_line(ev: dict[str, Any]) -> str:
     line = (
         f"val pixel MSE {mse:.5f} on {int(ev['val/chunks'])} chunks (persistence "
         f"{pers:.5f}, mean frame {ev['val/mse_mean_frame']:.5f}, shuffled actions "
-        f"{ev['val/mse_shuffled_actions']:.5f})"
+        f"{ev['val/mse_shuffled_actions']:.5f}"
+        + (f", one DDIM sample {ev['val/mse_sample']:.5f})" if "val/mse_sample" in ev else ")")
     )
-    if mse >= pers:
-        line += f"\nthe model does NOT beat persistence (the current frame repeated): {mse / pers:.2f}x its error"
+    ratio = mse / pers
+    if ratio >= 1.0:
+        line += (
+            f"\nthe model does NOT beat persistence (the current frame repeated): {ratio:.3f}x "
+            "its error"
+        )
+    elif ratio > 0.99:  # a model that predicts (almost) no change: not a win worth the name
+        line += (
+            f"\nthe model does NOT beat persistence by 1 % or more: {ratio:.3f}x its error (it "
+            "predicts almost no change)"
+        )
     else:
-        line += f"\nthe model beats persistence: {mse / pers:.2f}x its error"
+        line += f"\nthe model beats persistence: {ratio:.3f}x its error"
     return line

@@ -89,14 +89,15 @@ def load_vae_params(model: TPP, path: str) -> None:
 
 
 def evaluate(
-    predict, params, loader, mesh, key, max_batches: int
+    predict, params, loader, mesh, key, max_batches: int, sample=None
 ) -> tuple[dict[str, Any], tuple | None]:
     """Val pixel MSE of DDIM predictions beside persistence, the mean frame and shuffled actions
-    (:mod:`exumi_jax.training.evaluation`); ``max_batches`` 0 = the whole validation set."""
+    (:mod:`exumi_jax.training.evaluation`); ``max_batches`` 0 = the whole validation set. The
+    val loader yields the same fixed chunks in the same order on every call."""
     it = iter(loader)
     try:
         pairs = ((host, shard_batch(host, mesh)) for host in it)
-        return evaluate_predictions(predict, params, pairs, key, max_batches or None)
+        return evaluate_predictions(predict, params, pairs, key, max_batches or None, sample)
     finally:
         if hasattr(it, "close"):
             it.close()
@@ -173,8 +174,18 @@ def _train(
     loader = source.loader("train", tr.batch_size, tr.num_workers)
     val_loader = None
     if source.has_split("val"):
-        val_bs = (min(tr.batch_size, source.info("val")["samples_per_epoch"]) // n_dev) * n_dev
-        val_loader = source.loader("val", val_bs) if val_bs else None
+        # the fixed validation set (the same for every trainer.seed); its last batch is padded
+        # (rows with valid=False count in no metric), so a whole number of devices always works
+        val = source.info("val")
+        n_val = val["samples_per_epoch"]
+        val_bs = -(-min(tr.batch_size, n_val) // n_dev) * n_dev
+        val_loader = source.loader("val", val_bs)
+        n_batches = -(-n_val // (val_bs * jax.process_count()))  # per process
+        print(
+            f"validation: {n_val} fixed chunks of {val['episodes']} episodes "
+            f"(pipeline.split_seed {pipe.split_seed}), {n_batches} batches of {val_bs}; "
+            f"each eval reads {min(tr.eval_batches or n_batches, n_batches)} of them"
+        )
     else:
         print(
             f"{data_path}: {source.store.num_episodes} episode(s), no validation split "
@@ -192,7 +203,8 @@ def _train(
     bind = ModelBinder(graphdef, template, rest)
     dtype = jnp.bfloat16 if tr.compute_dtype == "bfloat16" else jnp.float32
     train_step = make_train_step(bind, tx, tr.ema_decay, dtype)
-    predict = make_predict(bind, tr.eval_sample_steps)
+    predict = make_predict(bind, tr.eval_sample_steps, temperature=0.0)  # the point prediction
+    sample = make_predict(bind, tr.eval_sample_steps)  # one random sample per chunk
 
     # ---------------------------------------------------------------- resume
     data_it = iter(loader)
@@ -262,7 +274,7 @@ def _train(
                 wait, t_log, n_log = 0.0, time.perf_counter(), 0
             if val_loader is not None and (step % tr.eval_every == 0 or step == tr.max_steps):
                 last_eval, panel = evaluate(
-                    predict, state["ema"], val_loader, mesh, eval_key, tr.eval_batches
+                    predict, state["ema"], val_loader, mesh, eval_key, tr.eval_batches, sample
                 )
                 if last_eval:
                     logger.log(step, last_eval)

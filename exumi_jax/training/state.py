@@ -24,6 +24,7 @@ __all__ = [
     "param_labels",
     "ema_update",
     "step_key",
+    "set_running_stats",
 ]
 
 
@@ -44,13 +45,18 @@ class OptimConfig:
             raise ValueError(f"mu_dtype must be float32 or bfloat16, got {self.mu_dtype!r}")
 
 
-def param_labels(params: Any) -> Any:
-    """``"vae"`` for VAE parameters, ``"rest"`` for everything else (same tree as params)."""
+RUNNING = "running"  # the top-level module of statistics set by the train step, not by Adam
+
+
+def param_labels(params: Any, train_vae: bool = True) -> Any:
+    """``"train"`` or ``"frozen"`` per parameter (same tree as params): the running statistics
+    are always frozen (``set_running_stats`` writes them), the VAE when ``train_vae`` is off."""
 
     def label(path, _):
         first = path[0]
         name = getattr(first, "key", getattr(first, "name", str(first)))
-        return "vae" if name == "vae" else "rest"
+        frozen = name == RUNNING or (name == "vae" and not train_vae)
+        return "frozen" if frozen else "train"
 
     return jax.tree_util.tree_map_with_path(label, params)
 
@@ -67,19 +73,34 @@ def lr_schedule(cfg: OptimConfig) -> optax.Schedule:
 
 
 def make_optimizer(cfg: OptimConfig, params: Any) -> optax.GradientTransformation:
-    schedule = lr_schedule(cfg)
+    """Clipped AdamW on the trainable parameters; frozen ones get exactly zero updates (a frozen
+    VAE's weights stay bit-identical, and the clip sees only trainable gradients)."""
     adamw = optax.chain(
         optax.clip_by_global_norm(cfg.grad_clip),
         optax.adamw(
-            schedule,
+            lr_schedule(cfg),
             weight_decay=cfg.weight_decay,
             mu_dtype=jnp.bfloat16 if cfg.mu_dtype == "bfloat16" else None,
         ),
     )
-    if cfg.train_vae:
-        return adamw
-    # a frozen VAE gets exactly zero updates: its weights stay bit-identical
-    return optax.multi_transform({"rest": adamw, "vae": optax.set_to_zero()}, param_labels(params))
+    return optax.multi_transform(
+        {"train": adamw, "frozen": optax.set_to_zero()}, param_labels(params, cfg.train_vae)
+    )
+
+
+def set_running_stats(params: dict, metrics: dict) -> tuple[dict, dict]:
+    """Write each ``running/<name>`` metric into ``params["running"][name]``; returns the new
+    params and the metrics without those entries."""
+    prefix = RUNNING + "/"
+    new = {k[len(prefix) :]: v for k, v in metrics.items() if k.startswith(prefix)}
+    if not new:
+        return params, metrics
+    if RUNNING not in params or set(new) != set(params[RUNNING]):
+        raise KeyError(f"running statistics {sorted(new)} do not match the model's")
+    params = dict(
+        params, **{RUNNING: {k: new[k].astype(v.dtype) for k, v in params[RUNNING].items()}}
+    )
+    return params, {k: v for k, v in metrics.items() if not k.startswith(prefix)}
 
 
 def init_state(

@@ -18,7 +18,7 @@ from flax import nnx
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
-from exumi_jax.training.state import ema_update, step_key
+from exumi_jax.training.state import ema_update, set_running_stats, step_key
 
 __all__ = [
     "ModelBinder",
@@ -87,6 +87,7 @@ def make_train_step(
         (_, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(state["params"], batch, key)
         updates, opt_state = tx.update(grads, state["opt_state"], state["params"])
         params = optax.apply_updates(state["params"], updates)
+        params, metrics = set_running_stats(params, metrics)
         metrics = dict(metrics, grad_norm=optax.global_norm(grads))
         new = {
             "step": state["step"] + 1,
@@ -100,10 +101,13 @@ def make_train_step(
     return jax.jit(train_step, donate_argnums=(0,))
 
 
-def make_predict(bind: ModelBinder, steps: int) -> Callable[[Any, dict, jax.Array], jax.Array]:
-    """``(params, batch, key) -> future frames (B, 4, H, W, 3)`` with DDIM in ``steps`` steps."""
+def make_predict(
+    bind: ModelBinder, steps: int, temperature: float = 1.0
+) -> Callable[[Any, dict, jax.Array], jax.Array]:
+    """``(params, batch, key) -> future frames (B, 4, H, W, 3)`` with DDIM in ``steps`` steps
+    from noise of ``temperature`` (0: the point prediction)."""
 
     def predict(params, batch, key):
-        return bind(params).predict(batch, key, steps)
+        return bind(params).predict(batch, key, steps, temperature)
 
     return jax.jit(predict)
