@@ -2,10 +2,10 @@
 actions (a disc that the actions press into the pad), train a tiny model for ``--steps`` steps and
 print its point-prediction MSE beside persistence and shuffled actions (issue #13).
 
-    python benchmarks/tpp_disc.py --steps 300
+    python benchmarks/tpp_disc.py --steps 300 --recon-weight 1000
 
-Issue #13 asks for this as a test once it passes: today (300 steps) the model does not beat
-persistence on it; see the closing note of the session that wrote it.
+Issue #13 asks for this as a test: at the default ``recon_weight`` 1 the model ties with
+persistence after 300 steps; at 1000 it measured 0.54x persistence, shuffled actions 2.9x worse.
 """
 
 import argparse
@@ -59,7 +59,7 @@ def disc_batch(rng: np.random.Generator, b: int) -> dict[str, np.ndarray]:
     }
 
 
-def main(steps: int = STEPS) -> dict:
+def main(steps: int = STEPS, recon_weight: float = 1.0) -> dict:
     cfg = TPPConfig(
         resolution=RES,
         rgb_resolution=8,
@@ -69,6 +69,7 @@ def main(steps: int = STEPS) -> dict:
         diffusion=DiffusionConfig(width=64, depth=2, sample_steps=8),
         rgb_width=4,
         use_rgb=False,
+        recon_weight=recon_weight,
     )
     model = TPP(cfg, rngs=nnx.Rngs(0))
     _, template, _ = nnx.split(model, nnx.Param, ...)
@@ -107,4 +108,6 @@ def main(steps: int = STEPS) -> dict:
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=STEPS)
-    main(parser.parse_args().steps)
+    parser.add_argument("--recon-weight", type=float, default=1.0, help="model.recon_weight")
+    args = parser.parse_args()
+    main(args.steps, args.recon_weight)

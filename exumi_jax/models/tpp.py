@@ -61,6 +61,11 @@ class TPPArchitecture:
     diffusion: DiffusionConfig = field(default_factory=DiffusionConfig)
     rgb_width: int = 32
     diffusion_weight: float = 1.0
+    # the pixel MSE of the one-step estimate is ~1e-3 where the v loss is ~1: at weight 1 it
+    # barely moves the head (benchmarks/tpp_disc.py, a disc pressed by the actions, 300 steps:
+    # val/mse 1.0x persistence at weight 1, 0.75x at 100, 0.45x at 1000). Not yet the default:
+    # on play data 1000 still tied with persistence after 50 steps of the README command, and
+    # one test run showed a loss spike (issue #13)
     recon_weight: float = 1.0
     vae_recon_weight: float = 1.0
     kl_weight: float = 1e-4
