@@ -117,8 +117,9 @@ def split_episodes(num_episodes: int, seed: int, val_every: int = 8) -> dict[str
 def spread_order(chunks: list[tuple[int, int]]) -> list[tuple[int, int]]:
     """``(episode, start)`` chunks reordered so that neighbours differ: round robin over the
     episodes (in their order), and within an episode of ``k`` chunks the order
-    ``0, s, 2 s, ... (mod k)`` with ``s`` the largest integer ``<= k / 2`` prime to ``k``. The shuffled-actions baseline gives each chunk its batch neighbour's actions, which
-    must be another episode's or far along the same one, not a chunk a few frames away."""
+    ``0, s, 2 s, ... (mod k)`` with ``s`` the largest integer ``<= k / 2`` prime to ``k``.
+    The shuffled-actions baseline gives each chunk its batch neighbour's actions, which must be
+    another episode's or far along the same one, not a chunk a few frames away."""
     by_episode: dict[int, list[tuple[int, int]]] = {}
     for chunk in chunks:
         by_episode.setdefault(chunk[0], []).append(chunk)

@@ -127,10 +127,9 @@ class ChunkSampler:
     Picklable: worker processes reopen the store lazily from its path (without re-listing its
     chunks: the source checked them when it opened the store).
 
-    ``fixed`` (validation) lists the chunks to return, index ``i`` -> ``fixed[i % len]``: as
-    ``(episode, start, frames)`` (frames drawn once, as :class:`ChunkSource` does) or
-    ``(episode, start)`` (history drawn from :meth:`rng`). Index ``i >= epoch_len`` is padding
-    (``valid`` False).
+    ``fixed`` (validation) lists the chunks to return, index ``i`` -> ``fixed[i % len]``, as
+    ``(episode, start, frames)`` with the frames drawn once (:class:`ChunkSource`). Index
+    ``i >= epoch_len`` is padding (``valid`` False).
     """
 
     def __init__(
@@ -142,7 +141,7 @@ class ChunkSampler:
         split: str,
         normalizer: ActionNormalizer,
         epoch_len: int,
-        fixed: list[tuple[int, int]] | list[tuple[int, int, np.ndarray]] | None = None,
+        fixed: list[tuple[int, int, np.ndarray]] | None = None,
     ):
         self.path, self.index, self.cfg, self.seed, self.split = path, index, cfg, seed, split
         self.normalizer, self.epoch_len, self.fixed = normalizer, epoch_len, fixed
@@ -172,9 +171,7 @@ class ChunkSampler:
         ds = self._open()
         rng = self.rng(global_index)
         if self.fixed is not None:
-            chunk = self.fixed[int(global_index) % len(self.fixed)]
-            episode, start = chunk[0], chunk[1]
-            frames = chunk[2] if len(chunk) > 2 else self.index.frames_for(episode, start, rng)
+            episode, start, frames = self.fixed[int(global_index) % len(self.fixed)]
             draws = 1
         else:
             episode, start, frames, draws = self.index.draw(rng)

@@ -21,10 +21,11 @@ Losses (weights in :class:`TPPConfig`):
   - ``diffusion``: MSE of the head's v (default) or epsilon output on the (scaled) future
     target tokens at a random noise level;
   - ``recon``: pixel MSE between decoded predictions and the true future frames. The prediction
-    is the decoded *one-step clean estimate* of ``x0`` (``schedule.split``) at the
-    sampled noise level (clipped; with ``diffusion.prediction = "eps"`` weighted per sample by
-    ``ab`` so that hopeless high-noise estimates do not dominate); it back-propagates into the head, the transformer, and the VAE
-    decoder, and costs one decoder pass instead of a full sampler run;
+    is the decoded *one-step clean estimate* of ``x0`` (``schedule.split``) at the sampled
+    noise level (clipped; with ``diffusion.prediction = "eps"`` weighted per sample by ``ab``
+    so that hopeless high-noise estimates do not dominate); it back-propagates into the head,
+    the transformer, and the VAE decoder, and costs one decoder pass instead of a full sampler
+    run;
     (``recon_frames`` random future frames per step, 0 = all 4: at 224 x 224 the decoder
     dominates the step);
   - ``vae_recon`` + ``kl``: the VAE's own reconstruction (of ``vae_recon_frames`` random history
