@@ -5,7 +5,7 @@ print its point-prediction MSE beside persistence and shuffled actions (issue #1
     python benchmarks/tpp_disc.py --steps 300 --recon-weight 1000
 
 Issue #13 asks for this as a test: at the default ``recon_weight`` 1 the model ties with
-persistence after 300 steps; at 1000 it measured 0.54x persistence, shuffled actions 2.9x worse.
+persistence after 300 steps; at 1000 it measured 0.49x persistence, shuffled actions 2.6x worse.
 """
 
 import argparse

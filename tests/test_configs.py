@@ -219,3 +219,11 @@ def test_default_dataset_generated_once_and_cached(tmp_path):
     assert other != first
     with pytest.raises(FileNotFoundError, match="does not exist"):
         resolve_dataset(DataConfig(path=str(tmp_path / "nope.zarr")))
+
+
+def test_vae_warmup_needs_a_trainable_vae():
+    assert compose_pretrain("model=tiny", "model.vae_warmup_steps=5").model.vae_warmup_steps == 5
+    with pytest.raises((ValueError, ConfigError), match="trainer.train_vae is false"):
+        compose_pretrain("model=tiny", "model.vae_warmup_steps=5", "trainer.train_vae=false")
+    with pytest.raises((ValueError, ConfigError), match="vae_warmup_steps must be >= 0"):
+        compose_pretrain("model=tiny", "model.vae_warmup_steps=-2")

@@ -193,10 +193,16 @@ def _norm(tree):
     return float(optax.global_norm(tree))
 
 
-def test_reconstruction_loss_trains_transformer_head_and_decoder():
+@pytest.fixture(scope="module")
+def trained3():
+    """``_trained(tiny_cfg(), updates=3)``, compiled once for the tests that read it."""
+    return _trained(tiny_cfg(), updates=3)
+
+
+def test_reconstruction_loss_trains_transformer_head_and_decoder(trained3):
     """The reference computes this term under no-grad; ours must reach every part."""
     # three updates: zero-initialised output and AdaLN layers open the path from the condition
-    bind, _, params, batch = _trained(tiny_cfg(), updates=3)
+    bind, _, params, batch = trained3
     grads = jax.jit(jax.grad(lambda p: bind(p).loss(batch, jax.random.key(7))[1]["recon"]))(params)
     assert _norm(grads["fusion"]) > 0
     assert _norm(grads["head"]) > 0
@@ -279,14 +285,14 @@ def test_bfloat16_loss_runs():
     assert model.head.inp.kernel[...].dtype == jnp.float32
 
 
-def test_running_target_stats_are_set_by_the_train_step_not_by_adam():
+def test_running_target_stats_are_set_by_the_train_step_not_by_adam(trained3):
     """The running RMS of the target: Adam (with weight decay) leaves it alone, the train step
     writes the loss's bias-corrected EMA into it, and it scales what the head generates."""
     from exumi_jax.training.state import set_running_stats
     from exumi_jax.training.step import make_train_step
 
     cfg = tiny_cfg()
-    bind, before, after, batch = _trained(cfg, updates=3)
+    bind, before, after, batch = trained3
     assert _unchanged(before["running"], after["running"])  # no gradient update, no decay
     assert float(bind(before).target_scale()) == 1.0  # nothing seen yet
     # one train step: weight (1 - m), sq = (1 - m) * mean square -> the scale is the batch RMS
@@ -320,3 +326,19 @@ def test_zero_change_is_exactly_persistence_and_absolute_target_is_not():
         assert same == residual
     with pytest.raises(ValueError, match="pixel_residual needs target 'delta'"):
         tiny_cfg(target="absolute", pixel_residual=True)
+
+
+def test_vae_warmup_trains_only_the_vae_until_its_last_step():
+    """Below ``vae_warmup_steps`` only the VAE's own terms have a gradient; from that step on the
+    head gets one too (the zero-initialised head: its output layer is the first to move)."""
+    model = TPP(tiny_cfg(vae_warmup_steps=3), rngs=nnx.Rngs(0))
+    graphdef, template, rest = nnx.split(model, nnx.Param, ...)
+    bind = ModelBinder(graphdef, template, rest)
+    params, batch = nnx.to_pure_dict(template), make_batch()
+    grad = jax.jit(lambda p, s: jax.grad(lambda q: bind(q).loss(batch, jax.random.key(0), s)[0])(p))
+    for step, joint in ((0, False), (2, False), (3, True)):
+        g = grad(params, jnp.asarray(step))
+        assert _norm(g["vae"]) > 0
+        assert (_norm(g["head"]) > 0) == joint, step
+    with pytest.raises(ValueError, match="vae_warmup_steps must be >= 0"):
+        tiny_cfg(vae_warmup_steps=-1)

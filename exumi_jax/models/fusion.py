@@ -22,6 +22,7 @@ from dataclasses import dataclass
 
 import jax
 import jax.numpy as jnp
+from einops import rearrange
 from flax import nnx
 
 from exumi_jax.models.layers import BlockStack, Mlp, TransformerBlock
@@ -44,10 +45,14 @@ class FusionConfig:
     max_offset: int = 64
     remat: bool = False
     # each future query starts from the encoder's output at the same patch of the current frame
-    # plus the mean of its action outputs (projected): without it the queries reach the actions
-    # only through attention diluted over every history token, and on a disc the actions move
-    # the decoder output changed by 1 % when the actions were shuffled (issue #13)
+    # plus the mean of the action outputs and, per future frame, a projection of all of them in
+    # order (each narrowed to action_skip_dim values): without it the queries reach the actions
+    # only through attention diluted over every history token (on a disc the actions move, the
+    # decoder output changed by 1 % when the actions were shuffled). The mean alone loses the
+    # order: on play data a pixel probe on the condition did not use the actions in 200 steps;
+    # the ordered part alone did not learn the disc in 300 (issue #13)
     query_skip: bool = True
+    action_skip_dim: int = 16
 
 
 def _init(shape, rngs: nnx.Rngs) -> nnx.Param:
@@ -61,6 +66,7 @@ class FusionTransformer(nnx.Module):
         tokens_per_frame: int,
         num_actions: int,
         cfg: FusionConfig,
+        future_frames: int = 4,
         *,
         rngs: nnx.Rngs,
         dtype=None,
@@ -88,7 +94,12 @@ class FusionTransformer(nnx.Module):
         self.out_norm = nnx.LayerNorm(d, rngs=rngs, dtype=dtype)
         if cfg.query_skip:
             self.skip_current = nnx.Linear(d, d, rngs=rngs, dtype=dtype)
-            self.skip_actions = nnx.Linear(d, d, rngs=rngs, dtype=dtype)
+            k = cfg.action_skip_dim
+            self.skip_action_tokens = nnx.Linear(d, k, rngs=rngs, dtype=dtype)
+            self.skip_actions = nnx.Linear(
+                num_actions * k, future_frames * d, rngs=rngs, dtype=dtype
+            )
+            self.skip_actions_mean = nnx.Linear(d, d, rngs=rngs, dtype=dtype)
 
     def _time(self, offsets: jax.Array) -> jax.Array:
         """``(B, T)`` frame offsets -> ``(B, T, D)`` learned temporal embeddings."""
@@ -152,8 +163,12 @@ class FusionTransformer(nnx.Module):
         if self.cfg.query_skip:
             n, start = self.n, 1 + (history_frames - 1) * self.n
             current = self.skip_current(enc[:, start : start + n])  # (B, N, D)
-            actions = self.skip_actions(jnp.mean(enc[:, 1 + history_frames * n :], axis=1))
-            q = q + current[:, None] + actions[:, None, None]
+            act = enc[:, 1 + history_frames * n :]  # (B, A, D)
+            narrow = self.skip_action_tokens(act)  # (B, A, k)
+            ordered = self.skip_actions(rearrange(narrow, "b a k -> b (a k)"))
+            pooled = self.skip_actions_mean(jnp.mean(act, axis=1))  # (B, D)
+            actions = rearrange(ordered, "b (t d) -> b t 1 d", t=tf) + pooled[:, None, None]
+            q = q + current[:, None] + actions
         q = q.reshape(b, tf * self.n, -1) + self.type_emb[...][3]
         x = jnp.concatenate([enc, q], axis=1)
         return self.out_norm(self.decoder(x)[:, enc.shape[1] :])

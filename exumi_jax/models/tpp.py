@@ -83,6 +83,10 @@ class TPPArchitecture:
     # VAE trains jointly): the noise schedule then sees unit-scale data
     normalize_target: bool = True
     target_rms_momentum: float = 0.99
+    # train only the VAE (its reconstruction and KL) for this many steps before the joint
+    # phase. Measured on 32 px play data (model=tiny, recon_weight 1000, 1,000 steps in all):
+    # 300 warm-up steps gave 0.957x persistence, none 0.931x, so it is off (issue #13)
+    vae_warmup_steps: int = 0
 
     def __post_init__(self) -> None:
         f = self.vae.downsample * self.fusion.patch_size
@@ -94,6 +98,8 @@ class TPPArchitecture:
             raise ValueError(f"target must be 'delta' or 'absolute', got {self.target!r}")
         if self.pixel_residual and self.target != "delta":
             raise ValueError("pixel_residual needs target 'delta'")
+        if self.vae_warmup_steps < 0:
+            raise ValueError(f"vae_warmup_steps must be >= 0, got {self.vae_warmup_steps}")
         if not 0.0 <= self.target_rms_momentum < 1.0:
             raise ValueError(
                 f"target_rms_momentum must be in [0, 1), got {self.target_rms_momentum}"
@@ -256,9 +262,11 @@ class TPP(nnx.Module):
 
     # ------------------------------------------------------------------ training
     def loss(
-        self, batch: dict[str, jax.Array], key: jax.Array
+        self, batch: dict[str, jax.Array], key: jax.Array, step: jax.Array | int | None = None
     ) -> tuple[jax.Array, dict[str, jax.Array]]:
-        """Total loss and its parts (see the module docstring)."""
+        """Total loss and its parts (see the module docstring). ``step`` (the train step, 0
+        first) switches off everything but the VAE's own terms while it is below
+        ``vae_warmup_steps``; ``None`` = past any warm-up."""
         cfg = self.cfg
         k_mask, k_t, k_noise, k_z, k_pick, k_rec = jax.random.split(key, 6)
         hist, fut = batch["tactile_history"], batch["tactile_future"]
@@ -303,9 +311,11 @@ class TPP(nnx.Module):
         # v: the estimate is bounded, and at high noise it is the condition's best guess
         w = self.schedule.ab(t) if pred_type == "eps" else jnp.ones_like(per_sample)
         recon = jnp.sum(w * per_sample) / jnp.maximum(jnp.sum(w), 1e-6)
+        joint = 1.0
+        if step is not None and cfg.vae_warmup_steps > 0:
+            joint = (jnp.asarray(step) >= cfg.vae_warmup_steps).astype(diffusion.dtype)
         total = (
-            cfg.diffusion_weight * diffusion
-            + cfg.recon_weight * recon
+            joint * (cfg.diffusion_weight * diffusion + cfg.recon_weight * recon)
             + cfg.vae_recon_weight * vae_recon
             + cfg.kl_weight * kl
         )

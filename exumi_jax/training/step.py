@@ -78,13 +78,15 @@ def make_train_step(
 ) -> Callable[[dict, dict], tuple[dict, dict]]:
     """``(state, batch) -> (state, metrics)`` under ``jax.jit`` with the state donated."""
 
-    def loss_fn(params, batch, key):
+    def loss_fn(params, batch, key, step):
         model = bind(params)
-        return model.loss(_cast(batch, compute_dtype), key)
+        return model.loss(_cast(batch, compute_dtype), key, step)
 
     def train_step(state, batch):
         key = step_key(state)
-        (_, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(state["params"], batch, key)
+        (_, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(
+            state["params"], batch, key, state["step"]
+        )
         updates, opt_state = tx.update(grads, state["opt_state"], state["params"])
         params = optax.apply_updates(state["params"], updates)
         params, metrics = set_running_stats(params, metrics)
