@@ -59,9 +59,8 @@ def mlp_on_actions(train, steps: int, batch: int, hidden: int = 64, lr: float = 
     """Change = MLP(flattened actions), zero-initialised output (starts at persistence)."""
     hist, fut, act = train
     a_dim, out = act[0].size, fut[0].size
-    k1, _ = jax.random.split(jax.random.key(0))
     params = {
-        "w1": jax.random.normal(k1, (a_dim, hidden)) / np.sqrt(a_dim),
+        "w1": jax.random.normal(jax.random.key(0), (a_dim, hidden)) / np.sqrt(a_dim),
         "b1": jnp.zeros(hidden),
         "w2": jnp.zeros((hidden, out)),
         "b2": jnp.zeros(out),

@@ -79,8 +79,6 @@ class ModelConfig(TPPArchitecture):
                 p.append(f"model.{key} must be >= 0, got {getattr(self, key)}")
         if self.x0_clip <= 0:
             p.append(f"model.x0_clip must be > 0, got {self.x0_clip}")
-        if self.vae_warmup_steps < 0:
-            p.append(f"model.vae_warmup_steps must be >= 0, got {self.vae_warmup_steps}")
         for key in ("vae_recon_frames", "recon_frames"):
             if not 0 <= getattr(self, key) <= 4:
                 p.append(f"model.{key} must be in [0, 4] (0 = all 4), got {getattr(self, key)}")
