@@ -3,7 +3,7 @@
 defaults:
   - pretrain_schema
   - data: synthetic
-  - model: small
+  - model: tiny
   - trainer: default
   - override hydra/job_logging: stdout
   - _self_

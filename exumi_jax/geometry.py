@@ -1,6 +1,6 @@
 """SE(3) helpers on numpy.
 
-Conventions (fixed by DESIGN.md):
+Conventions (fixed by docs/design.md):
 - positions in metres, angles in radians, times in seconds;
 - quaternions are ``[qx, qy, qz, qw]`` (scipy's scalar-last order);
 - a pose is either ``(pos (..., 3), quat (..., 4))`` or a homogeneous matrix ``(..., 4, 4)``;

@@ -82,10 +82,10 @@ def test_every_preset_composes_binds_and_validates(group, name):
     assert cfg.trainer.optim().max_steps == cfg.trainer.max_steps
 
 
-def test_defaults_compose_to_the_small_model_and_full_inputs():
+def test_defaults_compose_to_the_tiny_model_and_full_inputs():
     cfg = compose_pretrain()
-    assert (cfg.model.name, cfg.ablation.name, cfg.trainer.max_steps) == ("small", "full", 100)
-    assert cfg.data.path == "" and cfg.data.synthetic.resolution == 64
+    assert (cfg.model.name, cfg.ablation.name, cfg.trainer.max_steps) == ("tiny", "full", 1000)
+    assert cfg.data.path == "" and cfg.data.synthetic.resolution == cfg.model.resolution == 32
 
 
 @pytest.mark.parametrize("model", ["tiny", "small"])

@@ -221,11 +221,11 @@ def test_check_resume_sorts_changes_into_refused_forced_and_noted():
     new["model"]["fusion"]["remat"] = True  # memory only: allowed
     new["run_dir"] = "elsewhere"  # never compared
     assert check_resume("R", 4, base, new) == (
-        "changed on resume: model.fusion.remat: false -> true, trainer.eval_every: 50 -> 5"
+        "changed on resume: model.fusion.remat: false -> true, trainer.eval_every: 500 -> 5"
     )
     for key, msg in (
         (("trainer", "seed"), "trainer.seed: 0 -> 1"),
-        (("trainer", "batch_size"), "trainer.batch_size: 8 -> 1"),
+        (("trainer", "batch_size"), "trainer.batch_size: 16 -> 1"),
         (("pipeline", "tactile_stride"), "pipeline.tactile_stride: 3 -> 1"),
     ):
         new2 = json.loads(json.dumps(base))
@@ -313,7 +313,7 @@ def test_bad_values_fail_when_the_config_is_bound(tmp_path):
             ("resume=maybe", "resume must be auto or force, got 'maybe'"),
             ("trainer.keep_checkpoints=0", "trainer.keep_checkpoints must be >= 1, got 0"),
             ("trainer.ema_decay=1.5", r"trainer.ema_decay must be in \[0, 1\), got 1.5"),
-            ("model.fusion.heads=3", "model.fusion.width 128 must be divisible by"),
+            ("model.fusion.heads=3", "model.fusion.width 32 must be divisible by"),
         ):
             cfg = compose("pretrain", overrides=[override, f"data.cache_dir={cache}"])
             with pytest.raises(ConfigError, match=msg):

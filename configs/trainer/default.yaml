@@ -1,11 +1,11 @@
 # Schema: exumi_jax/training/config.py::TrainerConfig
 seed: 0
-max_steps: 100
-batch_size: 8
-eval_every: 50
-checkpoint_every: 50
+max_steps: 1000
+batch_size: 16
+eval_every: 500
+checkpoint_every: 250
 log_every: 10
-lr: 3.0e-4
+lr: 1.0e-3
 warmup_steps: 50
 weight_decay: 0.05
 grad_clip: 1.0

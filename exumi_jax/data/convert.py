@@ -4,7 +4,7 @@ Both are zarr v2 replay buffers (often ``.zarr.zip``, images JPEG-XL via ``image
 Differences handled here:
 
 - the reference exUMI pipeline stores ``data/tactile_combined`` as [darker, brighter, grey];
-  ours is [grey, brighter, darker] (DESIGN.md). Import detects the order (``auto``: from the
+  ours is [grey, brighter, darker] (docs/design.md). Import detects the order (``auto``: from the
   attributes, else from the data: the grey channel is the bright one) and reverses it; export
   with ``format=umi`` writes the reference order back. The conversion is recorded in attrs.
 - UMI datasets have no ``timestamp``; import synthesises ``i / fps`` per episode and says so.

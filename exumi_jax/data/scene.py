@@ -1,6 +1,6 @@
 """The synthetic scene: graspable objects and the wrist (GoPro) camera view.
 
-Frames (DESIGN.md units, metres):
+Frames (docs/design.md units, metres):
 - world / task frame: right-handed, z up, the table is the plane z = 0;
 - TCP frame = camera axes: x right (the fingers close along x), y down in the image,
   z forward (approach). The TCP is the centre between the two fingertip pads;

@@ -1,4 +1,4 @@
-"""The episode schema of DESIGN.md and its validation.
+"""The episode schema of docs/design.md and its validation.
 
 An episode is a ``dict[str, np.ndarray]`` of N frames at the camera rate. The required keys,
 their shapes and dtypes are fixed (they are the UMI / exUMI names, so datasets move between

@@ -1,6 +1,6 @@
 """Raw session -> episodes -> dataset, with a data-usability report.
 
-For each demo video of a session (DESIGN.md raw layout): frame times from the video start
+For each demo video of a session (docs/design.md raw layout): frame times from the video start
 (:func:`video_meta.video_start`: the GoPro timecode, to the frame, else the MP4 creation
 time, to 1 s; a ``video_starts`` file wins over both) plus presentation timestamps; every
 board-clock stream is moved onto the camera clock with the session's latency

@@ -1,6 +1,6 @@
 """A synthetic raw session with known ground truth: the end-to-end fixture for processing.
 
-Written in the raw session layout of DESIGN.md, as the recorder and the GoPro would leave it:
+Written in the raw session layout of docs/design.md, as the recorder and the GoPro would leave it:
 an ArUco sweep in ``latency_calibration/``, demo videos in ``videos/`` (MP4 creation time =
 their start, camera clock), and on the board clock, ``latency`` seconds late: the AR
 controller poses, the AS5600 readings (crossing the 4095 -> 0 wrap), and both tactile

@@ -3,7 +3,7 @@
 A 9DTact sensor is a camera looking at an illuminated gel. Pressing an object darkens the gel
 where it is indented (the darkening maps to depth through ``Pixel_to_Depth.npy``) and the
 displaced gel bulges into a brighter rim around the contact. With ``g`` the calibrated grey
-frame and ``r`` the no-contact reference (DESIGN.md)::
+frame and ``r`` the no-contact reference (docs/design.md)::
 
     ch0 = g
     ch1 = clip(scale * max(g - r, 0), 0, 255)   # brighter: convex bulge

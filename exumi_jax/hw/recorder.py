@@ -5,7 +5,7 @@ memory stays bounded by one chunk per stream and a stream that dies (exception, 
 camera) is recorded as a fault in ``session.json`` while the others go on. ``session.json`` is
 rewritten atomically every status period and at stop, so even a crash leaves counters that
 are at most one period old. Ctrl-C (KeyboardInterrupt) stops every thread and closes every
-file. Layout: DESIGN.md, "Raw session layout".
+file. Layout: docs/design.md, "Raw session layout".
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """Chunked, crash-safe stream files of the raw session layout, and per-stream counters.
 
-Layout (DESIGN.md): ``streams/<name>/chunk_NNNNNN.npz`` for row streams (pose, gripper) and
+Layout (docs/design.md): ``streams/<name>/chunk_NNNNNN.npz`` for row streams (pose, gripper) and
 ``chunk_NNNNNN.mp4`` + ``chunk_NNNNNN.npy`` (board-clock times) for camera streams. A chunk is
 written under a temporary name and renamed when complete, so a crash loses at most the open
 chunk and never leaves a half-written file under a final name. Memory is bounded by one chunk.

@@ -1,1 +1,1 @@
-"""flax.nnx modules (VAE, fusion transformer, diffusion head, TPP, BYOL, policy); no I/O."""
+"""flax.nnx modules (VAE, fusion transformer, diffusion head, TPP); no I/O."""

@@ -62,11 +62,10 @@ class TPPArchitecture:
     diffusion: DiffusionConfig = field(default_factory=DiffusionConfig)
     rgb_width: int = 32
     diffusion_weight: float = 1.0
-    # the pixel MSE of the one-step estimate is ~1e-3 where the v loss is ~1: at weight 1 it
-    # barely moves the head (benchmarks/tpp_disc.py, a disc pressed by the actions, 300 steps:
-    # val/mse 1.0x persistence at weight 1, 0.75x at 100, 0.45x at 1000). Not yet the default:
-    # on play data 1000 still tied with persistence after 50 steps of the README command, and
-    # one test run showed a loss spike (issue #13)
+    # the pixel MSE of the one-step estimate is ~1e-3 where the v loss is ~1. On the disc
+    # (benchmarks/tpp_disc.py, 150 steps) weight 1 ties with persistence and 1000 reaches 0.54x;
+    # on the play data (model=tiny, 32 px, 1,000 steps) weight 1 reaches 0.79x and 1000 stays at
+    # 1.00x after 750 steps. The play data decides (issue #13)
     recon_weight: float = 1.0
     vae_recon_weight: float = 1.0
     kl_weight: float = 1e-4

@@ -34,9 +34,20 @@ class VAEConfig:
         return 2 ** (len(self.channel_mult) - 1)
 
 
+# GroupNorm groups of at least this many channels. With one channel per group (instance norm)
+# every feature map has zero spatial mean after the norm, so the decoder's last conv fixes each
+# output channel's image mean at its bias (up to zero-padding border effects): a tiny or small
+# VAE could not darken a whole pad, and a latent change decoded through it barely moved the
+# image mean (random init: std of a channel's image mean over random latents 0.002 with 1
+# channel per group, 0.02 with 4). LDM's VAE has 32 groups of >= 4 channels (issue #13)
+MIN_GROUP_CHANNELS = 4
+
+
 def _groups(c: int) -> int:
-    for g in (32, 16, 8, 4, 2, 1):
-        if c % g == 0 and c >= g:
+    """GroupNorm group count for ``c`` channels: at most 32 groups of at least
+    ``MIN_GROUP_CHANNELS`` channels each (one group when ``c`` is smaller)."""
+    for g in (32, 16, 8, 4, 2):
+        if c % g == 0 and c >= g * MIN_GROUP_CHANNELS:
             return g
     return 1
 

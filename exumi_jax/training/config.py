@@ -101,12 +101,12 @@ class AblationConfig:
 @dataclass
 class TrainerConfig:
     seed: int = 0
-    max_steps: int = 100
-    batch_size: int = 8
-    eval_every: int = 50
-    checkpoint_every: int = 50
+    max_steps: int = 1000
+    batch_size: int = 16
+    eval_every: int = 500
+    checkpoint_every: int = 250
     log_every: int = 10
-    lr: float = 3e-4
+    lr: float = 1e-3
     warmup_steps: int = 50
     weight_decay: float = 0.05
     grad_clip: float = 1.0

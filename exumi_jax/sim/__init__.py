@@ -1,0 +1,1 @@
+"""Simulated worlds for checks and tasks (issue #12 moves the synthetic play world here)."""
