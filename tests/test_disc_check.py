@@ -6,6 +6,8 @@ import pytest
 from exumi_jax.sim.disc import DISC_ACTIONS, DISC_RESOLUTION, PRESS_STD, disc_batch
 from exumi_jax.training.quick_fit import fit_and_evaluate, small_frame_config
 
+STEPS = 150  # training steps of the learning check
+
 
 def test_disc_future_follows_the_actions():
     b = disc_batch(np.random.default_rng(0), 7)
@@ -30,6 +32,3 @@ def test_tpp_beats_persistence_and_uses_the_actions_on_the_disc():
     mse, pers = row["val/mse"], row["val/mse_persistence"]
     assert mse < 0.8 * pers, row
     assert row["val/mse_shuffled_actions"] > 1.2 * mse, row
-
-
-STEPS = 150
