@@ -8,7 +8,7 @@ from __future__ import annotations
 import argparse
 import time
 
-from exumi_jax.data.synthetic import EpisodeRenderer, SyntheticConfig
+from exumi_jax.sim.synthetic import EpisodeRenderer, SyntheticConfig
 
 
 def main() -> None:

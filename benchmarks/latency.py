@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from exumi_jax.data.latency import calibrate_latency, estimate_latency, track_marker
-from exumi_jax.data.synthetic_sweep import SweepConfig, render_sweep
+from exumi_jax.sim.synthetic_sweep import SweepConfig, render_sweep
 
 
 def main() -> None:

@@ -13,7 +13,7 @@ import time
 from pathlib import Path
 
 from exumi_jax.data.pipeline import make_loader, pipeline_info
-from exumi_jax.data.synthetic import SyntheticConfig, generate_dataset
+from exumi_jax.sim.synthetic import SyntheticConfig, generate_dataset
 
 
 def measure(path: Path, batch: int, workers: int, seconds: float) -> tuple[float, float]:

@@ -33,7 +33,7 @@ def main() -> None:
     ap.add_argument("--demos", type=int, nargs="+", default=[2, 4, 8])
     ap.add_argument("--seconds", type=int, default=10)
     args = ap.parse_args()
-    from exumi_jax.data.synthetic_session import SessionConfig, make_session
+    from exumi_jax.sim.synthetic_session import SessionConfig, make_session
 
     tmp = Path(tempfile.mkdtemp())
     print(f"demos of {args.seconds} s; tactile 640 x 480 x 2 at 30 fps -> 224 x 224")

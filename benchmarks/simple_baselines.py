@@ -20,9 +20,9 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from exumi_jax.data.default_dataset import DataConfig, resolve_dataset
 from exumi_jax.data.pipeline import ChunkSource, PipelineConfig
-from exumi_jax.data.synthetic import SyntheticConfig
+from exumi_jax.sim.default_dataset import DataConfig, resolve_dataset
+from exumi_jax.sim.synthetic import SyntheticConfig
 
 
 def collect(source: ChunkSource, split: str, batches: int, batch_size: int = 16):

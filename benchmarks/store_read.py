@@ -22,7 +22,7 @@ import zarr
 from imagecodecs.numcodecs import Jpegxl
 
 from exumi_jax.data.store import open_dataset
-from exumi_jax.data.synthetic import SyntheticConfig, generate_dataset
+from exumi_jax.sim.synthetic import SyntheticConfig, generate_dataset
 
 KEYS = ("tactile_combined", "camera0_rgb")
 

@@ -30,9 +30,9 @@ def _model_cfg(name: str) -> dict:
 
 def _build(model_cfg: dict, dtype: str):
     """``(PretrainConfig, TPP)`` for a model config dict."""
-    from exumi_jax.config import to_dataclass
+    from exumi_jax.cli import to_dataclass
     from exumi_jax.training.config import PretrainConfig
-    from exumi_jax.training.pretrain import build_model
+    from exumi_jax.training.model import build_model
 
     cfg = to_dataclass({"model": model_cfg, "trainer": {"compute_dtype": dtype}}, PretrainConfig)
     return cfg, build_model(cfg)
@@ -59,8 +59,8 @@ def model_flops(model_cfg: dict, batch: dict, dtype: str) -> float:
     return float(cost.get("flops", float("nan"))) if cost else float("nan")
 
 
-def breakdown(model_cfg: dict, dtype: str) -> dict:
-    """Seconds of forward + backward of each part of the batch-1 step, timed alone: the VAE
+def breakdown(model_cfg: dict, dtype: str, batch: int = 1) -> dict:
+    """Seconds of forward + backward of each part of a batch-``batch`` step, timed alone: the VAE
     encoder on the 4 history frames, the VAE encoder on the 4 future frames (forward only), the
     VAE decoder on the frames of the two pixel losses, the fusion encoder and decoder, the
     diffusion head."""
@@ -72,18 +72,18 @@ def breakdown(model_cfg: dict, dtype: str) -> dict:
     m = cfg.model
     r, lat = m.resolution, m.resolution // m.vae.downsample
     rng = jax.random.key(0)
-    frames = jax.random.uniform(rng, (1, 4, r, r, 3))
+    frames = jax.random.uniform(rng, (batch, 4, r, r, 3))
     n_dec = (m.recon_frames or 4) + (m.vae_recon_frames or 4)
-    z = jax.random.normal(rng, (1, n_dec, lat, lat, m.vae.latent_channels))
+    z = jax.random.normal(rng, (batch, n_dec, lat, lat, m.vae.latent_channels))
     tok = model.tokens_per_frame
     d, td = m.fusion.width, model.token_dim
-    hist = jax.random.normal(rng, (1, 4 * tok, td))
-    offs = jnp.array([[-9, -6, -3, 0]])
-    acts = jax.random.normal(rng, (1, cfg.pipeline.num_actions, 10))
-    rgb = jax.random.normal(rng, (1, d))
-    enc_out = jax.random.normal(rng, (1, 1 + 4 * tok + cfg.pipeline.num_actions, d))
-    cond = jax.random.normal(rng, (1, 4 * tok, d))
-    t = jnp.array([500])
+    hist = jax.random.normal(rng, (batch, 4 * tok, td))
+    offs = jnp.tile(jnp.array([[-9, -6, -3, 0]]), (batch, 1))
+    acts = jax.random.normal(rng, (batch, cfg.pipeline.num_actions, 10))
+    rgb = jax.random.normal(rng, (batch, d))
+    enc_out = jax.random.normal(rng, (batch, 1 + 4 * tok + cfg.pipeline.num_actions, d))
+    cond = jax.random.normal(rng, (batch, 4 * tok, d))
+    t = jnp.full((batch,), 500)
 
     def timed(fn, *args) -> float:
         f = jax.jit(fn)
@@ -199,7 +199,7 @@ def loader_rate(model_name: str, batch: int) -> float:
     import tempfile
 
     from exumi_jax.data.pipeline import make_loader
-    from exumi_jax.data.synthetic import SyntheticConfig, generate_dataset
+    from exumi_jax.sim.synthetic import SyntheticConfig, generate_dataset
 
     res = _model_cfg(model_name)["resolution"]
     with tempfile.TemporaryDirectory() as tmp:
@@ -245,7 +245,9 @@ def main() -> None:
     args = ap.parse_args()
     if args.child:
         if args.breakdown:
-            print("RESULT " + json.dumps(breakdown(_model_cfg(args.model), args.dtype)))
+            print(
+                "RESULT " + json.dumps(breakdown(_model_cfg(args.model), args.dtype, args.batch[0]))
+            )
             return
         res = child(args.model, args.batch[0], args.steps, args.dtype, args.mu_dtype)
         print("RESULT " + json.dumps(res))
@@ -287,13 +289,15 @@ def main() -> None:
                     )
     if args.breakdown:
         parts = _run_child(
-            "breakdown", ["--breakdown", "--model", args.model, "--dtype", args.dtype]
+            "breakdown",
+            ["--breakdown", "--model", args.model, "--dtype", args.dtype]
+            + ["--batch", str(args.batch[0])],
         )
         if parts is not None:
             total = sum(parts.values())
-            print(f"parts of the batch-1 step timed alone (sum {total:.1f} s):")
+            print(f"parts of the batch-{args.batch[0]} step timed alone (sum {total:.2f} s):")
             for k, v in sorted(parts.items(), key=lambda kv: -kv[1]):
-                print(f"  {k:24s} {v:6.2f} s  {v / total:4.0%}")
+                print(f"  {k:24s} {v:7.3f} s  {v / total:4.0%}")
     if args.loader:
         for r in results:
             rate = loader_rate(args.model, r["batch"])

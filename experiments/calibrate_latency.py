@@ -15,13 +15,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-import hydra
 import numpy as np
-from omegaconf import DictConfig
 
-from exumi_jax.config import register_schema, run_or_exit
+from exumi_jax.cli import hydra_entry_point
 from exumi_jax.data.latency import AXES, LatencyError, calibrate_latency
-from exumi_jax.data.video_meta import VideoError
 
 
 @dataclass
@@ -46,9 +43,6 @@ class CalibrateLatencyConfig:
             raise ValueError(f"axis must be one of {sorted(AXES)}, got {self.axis!r}")
         if not self.d_min < self.d_max:
             raise ValueError(f"d_min ({self.d_min}) must be below d_max ({self.d_max})")
-
-
-register_schema("calibrate_latency_schema", CalibrateLatencyConfig)
 
 
 def load_poses(path: str) -> tuple[np.ndarray, np.ndarray]:
@@ -80,10 +74,7 @@ def run(cfg: CalibrateLatencyConfig) -> dict:
     return res
 
 
-@hydra.main(config_path="../configs", config_name="calibrate_latency", version_base="1.3")
-def main(cfg: DictConfig) -> None:
-    run_or_exit(run, cfg, CalibrateLatencyConfig, (LatencyError, VideoError), code=1)
-
+main = hydra_entry_point("calibrate_latency", CalibrateLatencyConfig, run)
 
 if __name__ == "__main__":
     main()

@@ -13,10 +13,7 @@ from __future__ import annotations
 import sys
 from dataclasses import dataclass
 
-import hydra
-from omegaconf import DictConfig
-
-from exumi_jax.config import register_schema, run_or_exit
+from exumi_jax.cli import hydra_entry_point
 from exumi_jax.data.check import check_dataset, format_dataset_report
 
 
@@ -33,9 +30,6 @@ class CheckDatasetConfig:
             raise ValueError(f"validate must be open or full, got {self.validate!r}")
 
 
-register_schema("check_dataset_schema", CheckDatasetConfig)
-
-
 def run(cfg: CheckDatasetConfig):
     report = check_dataset(
         cfg.path, cfg.validate == "full", cfg.pixel_threshold, cfg.share_threshold, cfg.progress
@@ -46,10 +40,7 @@ def run(cfg: CheckDatasetConfig):
     return report
 
 
-@hydra.main(config_path="../configs", config_name="check_dataset", version_base="1.3")
-def main(cfg: DictConfig) -> None:
-    run_or_exit(run, cfg, CheckDatasetConfig)
-
+main = hydra_entry_point("check_dataset", CheckDatasetConfig, run)
 
 if __name__ == "__main__":
     main()

@@ -13,13 +13,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import hydra
-from omegaconf import DictConfig
-
-from exumi_jax.config import register_schema, run_or_exit
-from exumi_jax.data.convert import ConvertError, export_umi, import_dataset
-from exumi_jax.data.schema import EpisodeValidationError
-from exumi_jax.data.store import StoreError
+from exumi_jax.cli import hydra_entry_point
+from exumi_jax.data.convert import export_umi, import_dataset
 
 
 @dataclass
@@ -43,9 +38,6 @@ class ImportZarrConfig:
             )
 
 
-register_schema("import_zarr_schema", ImportZarrConfig)
-
-
 def run(cfg: ImportZarrConfig) -> dict:
     if cfg.format == "umi":
         res = export_umi(
@@ -64,16 +56,7 @@ def run(cfg: ImportZarrConfig) -> dict:
     return res
 
 
-@hydra.main(config_path="../configs", config_name="import_zarr", version_base="1.3")
-def main(cfg: DictConfig) -> None:
-    run_or_exit(
-        run,
-        cfg,
-        ImportZarrConfig,
-        (ConvertError, StoreError, EpisodeValidationError, FileNotFoundError, FileExistsError),
-        code=1,
-    )
-
+main = hydra_entry_point("import_zarr", ImportZarrConfig, run)
 
 if __name__ == "__main__":
     main()

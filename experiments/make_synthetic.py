@@ -3,18 +3,15 @@
     python -m experiments.make_synthetic out=DIR episodes=N seed=S mode=play|task resolution=R
 
 Writes a UMI-style zarr replay buffer at ``out`` and prints a summary. Every key of
-:class:`exumi_jax.data.synthetic.SyntheticConfig` can be set the same way.
+:class:`exumi_jax.sim.synthetic.SyntheticConfig` can be set the same way.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
-import hydra
-from omegaconf import DictConfig
-
-from exumi_jax.config import register_schema, run_or_exit
-from exumi_jax.data.synthetic import SyntheticConfig, generate_dataset
+from exumi_jax.cli import hydra_entry_point
+from exumi_jax.sim.synthetic import SyntheticConfig, generate_dataset
 
 
 @dataclass
@@ -24,9 +21,6 @@ class MakeSyntheticConfig(SyntheticConfig):
     out: str = "data/synthetic_play.zarr"
     overwrite: bool = False
     progress: bool = True
-
-
-register_schema("make_synthetic_schema", MakeSyntheticConfig)
 
 
 def run(cfg: MakeSyntheticConfig) -> dict:
@@ -47,10 +41,7 @@ def run(cfg: MakeSyntheticConfig) -> dict:
     return summary
 
 
-@hydra.main(config_path="../configs", config_name="make_synthetic", version_base="1.3")
-def main(cfg: DictConfig) -> None:
-    run_or_exit(run, cfg, MakeSyntheticConfig, (FileExistsError, FileNotFoundError), code=2)
-
+main = hydra_entry_point("make_synthetic", MakeSyntheticConfig, run, code=2)
 
 if __name__ == "__main__":
     main()

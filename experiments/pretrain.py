@@ -1,6 +1,6 @@
 """TPP pretraining.
 
-    python -m experiments.pretrain                                   # synthetic default, model=small
+    python -m experiments.pretrain                                   # synthetic default, model=tiny
     python -m experiments.pretrain model=tiny trainer.max_steps=3 +ablation=no_action run_dir=D
 
 Re-running the same command resumes from ``run_dir``.
@@ -8,17 +8,17 @@ Re-running the same command resumes from ``run_dir``.
 
 from __future__ import annotations
 
-import logging
+from exumi_jax.host_malloc import reexec_with_malloc_tunables
 
-import hydra
-from omegaconf import DictConfig
+if __name__ == "__main__":  # first: glibc reads GLIBC_TUNABLES only at process start
+    reexec_with_malloc_tunables()
 
-from exumi_jax.config import register_schema, run_or_exit
+# ruff: noqa: E402  (the heavy imports come after the re-exec)
+
+from exumi_jax.cli import hydra_entry_point
 from exumi_jax.training.config import PretrainConfig
 from exumi_jax.training.evaluation import beats_persistence_line
 from exumi_jax.training.pretrain import run
-
-register_schema("pretrain_schema", PretrainConfig)
 
 
 def pretrain(cfg: PretrainConfig) -> dict:
@@ -30,12 +30,7 @@ def pretrain(cfg: PretrainConfig) -> dict:
     return result
 
 
-@hydra.main(config_path="../configs", config_name="pretrain", version_base="1.3")
-def main(cfg: DictConfig) -> None:
-    for name in ("absl", "orbax", "jax", "grain"):  # keep the console to progress and results
-        logging.getLogger(name).setLevel(logging.WARNING)
-    run_or_exit(pretrain, cfg, PretrainConfig)
-
+main = hydra_entry_point("pretrain", PretrainConfig, pretrain)
 
 if __name__ == "__main__":
     main()

@@ -16,21 +16,14 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import hydra
-from omegaconf import DictConfig
-
-from exumi_jax.config import register_schema, run_or_exit
-from exumi_jax.data.session import ProcessConfig, SessionError, format_report, process_session
-from exumi_jax.data.store import StoreError
+from exumi_jax.cli import hydra_entry_point
+from exumi_jax.data.session import ProcessConfig, format_report, process_session
 
 
 @dataclass
 class ProcessSessionConfig(ProcessConfig):
     session: str = "???"
     out: str = "???"
-
-
-register_schema("process_session_schema", ProcessSessionConfig)
 
 
 def run(cfg: ProcessSessionConfig) -> dict:
@@ -41,16 +34,7 @@ def run(cfg: ProcessSessionConfig) -> dict:
     return report
 
 
-@hydra.main(config_path="../configs", config_name="process_session", version_base="1.3")
-def main(cfg: DictConfig) -> None:
-    run_or_exit(
-        run,
-        cfg,
-        ProcessSessionConfig,
-        (SessionError, StoreError, ValueError, FileNotFoundError),
-        code=1,
-    )
-
+main = hydra_entry_point("process_session", ProcessSessionConfig, run)
 
 if __name__ == "__main__":
     main()

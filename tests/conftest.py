@@ -19,7 +19,7 @@ from pathlib import Path  # noqa: E402
 import pytest  # noqa: E402
 
 from exumi_jax.assets import SENSOR_LEFT  # noqa: E402
-from exumi_jax.data.synthetic import SyntheticConfig, generate_dataset  # noqa: E402
+from exumi_jax.sim.synthetic import SyntheticConfig, generate_dataset  # noqa: E402
 
 # derived statistics (and generated defaults) go to a cache folder: keep the tests' own, so the
 # suite never reads or fills the user's ~/.cache/exumi_jax (subprocesses inherit it)

@@ -14,12 +14,12 @@ from hydra.core.config_store import ConfigStore
 from omegaconf import OmegaConf
 
 import experiments.pretrain  # noqa: F401  (registers the pretrain schema with Hydra)
-from exumi_jax.config import ConfigError, to_dataclass
-from exumi_jax.data.default_dataset import DataConfig, resolve_dataset
-from exumi_jax.data.synthetic import SyntheticConfig
+from exumi_jax.cli import ConfigError, to_dataclass
 from exumi_jax.models.tpp import TPPConfig
+from exumi_jax.sim.default_dataset import DataConfig, resolve_dataset
+from exumi_jax.sim.synthetic import SyntheticConfig
 from exumi_jax.training.config import PretrainConfig, tpp_config
-from exumi_jax.training.pretrain import build_model
+from exumi_jax.training.model import build_model
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 GROUPS = ("data", "model", "trainer", "ablation")

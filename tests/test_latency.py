@@ -15,8 +15,8 @@ from exumi_jax.data.latency import (
     estimate_latency,
     load_fisheye_intrinsics,
 )
-from exumi_jax.data.synthetic_sweep import SweepConfig, render_sweep
 from exumi_jax.data.video_meta import mp4_creation_time
+from exumi_jax.sim.synthetic_sweep import SweepConfig, render_sweep
 
 SMALL = dict(seconds=8.0, width=320, height=180, px_per_m=900.0)
 

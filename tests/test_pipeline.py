@@ -15,7 +15,7 @@ from exumi_jax.data.pipeline import (
 )
 from exumi_jax.data.stats import StatsCache, frame_activity
 from exumi_jax.data.store import create_dataset, open_dataset
-from exumi_jax.data.synthetic import SyntheticConfig, generate_dataset
+from exumi_jax.sim.synthetic import SyntheticConfig, generate_dataset
 
 STRIDE = 3
 

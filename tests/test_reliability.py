@@ -13,7 +13,6 @@ import pytest
 import zarr
 
 from experiments import import_zarr, make_synthetic
-from exumi_jax.data import synthetic
 from exumi_jax.data.check import check_dataset
 from exumi_jax.data.replace import staged_output
 from exumi_jax.data.store import (
@@ -23,7 +22,8 @@ from exumi_jax.data.store import (
     create_dataset,
     open_dataset,
 )
-from exumi_jax.data.synthetic import SyntheticConfig, generate_dataset
+from exumi_jax.sim import synthetic
+from exumi_jax.sim.synthetic import SyntheticConfig, generate_dataset
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -21,8 +21,8 @@ import numpy as np
 import pytest
 from hydra import compose, initialize_config_dir
 
-from exumi_jax.config import ConfigError, to_dataclass
-from exumi_jax.data.synthetic import SyntheticConfig, generate_dataset
+from exumi_jax.cli import ConfigError, to_dataclass
+from exumi_jax.sim.synthetic import SyntheticConfig, generate_dataset
 from exumi_jax.training.config import PretrainConfig
 from exumi_jax.training.pretrain import run
 from exumi_jax.training.run_dir import (

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from exumi_jax.data import tactile
-from exumi_jax.data.sensor_model import SHAPES, Contact, GelParams, SensorModel
+from exumi_jax.sim.sensor_model import SHAPES, Contact, GelParams, SensorModel
 
 
 @pytest.fixture(scope="module")

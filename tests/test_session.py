@@ -13,7 +13,7 @@ from scipy.spatial.transform import Rotation
 
 from exumi_jax.data.session import ProcessConfig, SessionError, process_session
 from exumi_jax.data.store import open_dataset
-from exumi_jax.data.synthetic_session import SessionConfig, SessionTruth, make_session
+from exumi_jax.sim.synthetic_session import SessionConfig, SessionTruth, make_session
 
 
 def rotation_error_deg(rv_a, rv_b):

@@ -9,8 +9,8 @@ import pytest
 
 from exumi_jax.data.session import ProcessConfig, format_report, process_session
 from exumi_jax.data.store import open_dataset
-from exumi_jax.data.synthetic_session import SessionConfig, SessionTruth, make_session
 from exumi_jax.data.video_meta import mp4_creation_time, set_mp4_creation_time
+from exumi_jax.sim.synthetic_session import SessionConfig, SessionTruth, make_session
 
 av = pytest.importorskip("av", reason="PyAV (dev extra) writes the timecode tracks")
 

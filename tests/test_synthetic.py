@@ -9,11 +9,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from exumi_jax.data.play import PlaySimulator
-from exumi_jax.data.scene import OBJECT_KINDS, sample_object
 from exumi_jax.data.store import open_dataset
-from exumi_jax.data.synthetic import EpisodeRenderer, SyntheticConfig, generate_dataset
 from exumi_jax.data.tactile import active_share
+from exumi_jax.sim.play import PlaySimulator
+from exumi_jax.sim.scene import OBJECT_KINDS, sample_object
+from exumi_jax.sim.synthetic import EpisodeRenderer, SyntheticConfig, generate_dataset
 
 ROOT = Path(__file__).resolve().parents[1]
 

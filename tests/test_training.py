@@ -16,12 +16,14 @@ import orbax.checkpoint as ocp
 import pytest
 from flax import nnx
 
-from exumi_jax.config import to_dataclass
+from exumi_jax.cli import to_dataclass
 from exumi_jax.data.pipeline import chunk_dataset
-from exumi_jax.data.synthetic import SyntheticConfig, generate_dataset
+from exumi_jax.sim.synthetic import SyntheticConfig, generate_dataset
+from exumi_jax.training import load_run
 from exumi_jax.training.config import PretrainConfig
 from exumi_jax.training.logger import MetricsLogger
-from exumi_jax.training.pretrain import build_model, run
+from exumi_jax.training.model import build_model, model_with_params
+from exumi_jax.training.pretrain import run
 from exumi_jax.training.step import MODEL_KEYS, ModelBinder
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -215,14 +217,35 @@ def test_resume_continues_exactly(data, tmp_path):
     assert float(optax.global_norm(a["opt_state"])) > 0
 
 
+def test_load_run_gives_the_trained_ema_model(data, tmp_path):
+    cfg = make_cfg(data, tmp_path / "r")  # the config of the resume test: compiled once
+    res = run(cfg, progress=False, return_state=True)
+    model, normalizer, loaded = load_run(tmp_path / "r")
+    assert loaded == cfg
+    meta = ocp.CheckpointManager(tmp_path / "r" / "checkpoints").restore(
+        6, args=ocp.args.Composite(meta=ocp.args.JsonRestore())
+    )["meta"]
+    assert normalizer.to_dict() == meta["action_stats"]
+    history = jax.random.uniform(jax.random.key(5), (3, 4, 16, 16, 3))
+    want = model_with_params(cfg, res["state"]["ema"]).encode_tactile(history)
+    np.testing.assert_array_equal(model.encode_tactile(history), want)
+    # the EMA weights, not the raw parameters (they differ after 6 steps)
+    raw = model_with_params(cfg, res["state"]["params"]).encode_tactile(history)
+    assert not np.allclose(raw, want)
+    with pytest.raises(FileNotFoundError, match="no checkpoint at step 7"):
+        load_run(tmp_path / "r", step=7)
+    with pytest.raises(FileNotFoundError, match="no checkpoint"):
+        load_run(tmp_path / "nothing")
+
+
 def test_one_step_on_four_devices_equals_one_device(data, tmp_path):
     script = textwrap.dedent(f"""
         import numpy as np, jax, optax
         from flax import nnx
-        from exumi_jax.config import to_dataclass
+        from exumi_jax.cli import to_dataclass
         from exumi_jax.data.pipeline import chunk_dataset
         from exumi_jax.training.config import PretrainConfig
-        from exumi_jax.training.pretrain import build_model
+        from exumi_jax.training.model import build_model
         from exumi_jax.training.state import init_state
         from exumi_jax.training.step import ModelBinder, make_mesh, make_train_step, replicate, shard_batch
         assert len(jax.devices()) == 4

@@ -6,11 +6,11 @@ from collections import Counter
 import numpy as np
 import pytest
 
-from exumi_jax.config import ConfigError, to_dataclass
+from exumi_jax.cli import ConfigError, to_dataclass
 from exumi_jax.data.chunks import ChunkConfig, ChunkIndex, spread_order
 from exumi_jax.data.pipeline import ChunkSource, PipelineConfig
 from exumi_jax.data.store import open_dataset
-from exumi_jax.data.synthetic import SyntheticConfig, generate_dataset
+from exumi_jax.sim.synthetic import SyntheticConfig, generate_dataset
 from exumi_jax.training.config import PretrainConfig
 
 STRIDE = 3

@@ -1,7 +1,7 @@
 # The built-in default: synthetic play data, generated once and cached (data.path empty), at the
 # default model's resolution (model=tiny: 32 px; give data.synthetic.resolution=64 with
 # model=small, 224 with model=paper, or data=paper).
-# Schema: exumi_jax/data/default_dataset.py::DataConfig.
+# Schema: exumi_jax/sim/default_dataset.py::DataConfig.
 path: ""
 cache_dir: ""
 synthetic:

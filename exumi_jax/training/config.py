@@ -1,16 +1,16 @@
 """The pretraining config: validated dataclasses that Hydra's ``pretrain.yaml`` binds to.
 
 Every value is checked when the config is bound (``__post_init__``), before any data is made or
-anything is written: a bad value is one :class:`~exumi_jax.config.ConfigError` line naming it.
+anything is written: a bad value is one :class:`~exumi_jax.cli.ConfigError` line naming it.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field, fields
 
-from exumi_jax.data.default_dataset import DataConfig
 from exumi_jax.data.pipeline import PipelineConfig
 from exumi_jax.models.tpp import TPPArchitecture, TPPConfig
+from exumi_jax.sim.default_dataset import DataConfig
 from exumi_jax.training.state import OptimConfig
 
 __all__ = ["ModelConfig", "AblationConfig", "TrainerConfig", "PretrainConfig", "tpp_config"]

@@ -26,18 +26,17 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 from flax import nnx
 from tqdm import tqdm
 
-from exumi_jax.data.default_dataset import resolve_dataset
 from exumi_jax.data.pipeline import ChunkSource
-from exumi_jax.models.tpp import TPP
+from exumi_jax.sim.default_dataset import resolve_dataset
 from exumi_jax.training.checkpoint import Checkpointer
-from exumi_jax.training.config import PretrainConfig, tpp_config
+from exumi_jax.training.config import PretrainConfig
 from exumi_jax.training.evaluation import evaluate_predictions
 from exumi_jax.training.logger import MetricsLogger, save_panel
 from exumi_jax.training.memory import release_host_memory
+from exumi_jax.training.model import build_model
 from exumi_jax.training.run_dir import RunDirLock, check_resume, set_aside_metrics, trim_metrics
 from exumi_jax.training.state import init_state, lr_schedule, make_optimizer
 from exumi_jax.training.step import (
@@ -49,43 +48,9 @@ from exumi_jax.training.step import (
     shard_batch,
 )
 
-__all__ = ["run", "build_model", "evaluate", "load_vae_params"]
+__all__ = ["run", "evaluate"]
 
 log = logging.getLogger(__name__)
-
-
-def build_model(cfg: PretrainConfig) -> TPP:
-    dtype = jnp.bfloat16 if cfg.trainer.compute_dtype == "bfloat16" else None
-    model = TPP(tpp_config(cfg), rngs=nnx.Rngs(cfg.trainer.seed), dtype=dtype)
-    if cfg.model.vae_weights:
-        load_vae_params(model, cfg.model.vae_weights)
-    return model
-
-
-def load_vae_params(model: TPP, path: str) -> None:
-    """Load VAE weights from a local ``.npz`` of flattened ``a/b/c`` parameter paths."""
-    p = Path(path)
-    if not p.exists():
-        raise FileNotFoundError(f"VAE weights {p} not found (weights are never downloaded)")
-    flat = dict(np.load(p))
-    state = nnx.state(model.vae, nnx.Param)
-    pure = nnx.to_pure_dict(state)
-    leaves = jax.tree_util.tree_flatten_with_path(pure)[0]
-    missing = []
-    for path_keys, _ in leaves:
-        name = "/".join(str(getattr(k, "key", k)) for k in path_keys)
-        if name not in flat:
-            missing.append(name)
-    if missing:
-        raise KeyError(
-            f"{p}: missing VAE parameters {missing[:5]} (+{max(len(missing) - 5, 0)} more)"
-        )
-    new = jax.tree_util.tree_map_with_path(
-        lambda kp, x: jnp.asarray(flat["/".join(str(getattr(k, "key", k)) for k in kp)], x.dtype),
-        pure,
-    )
-    nnx.replace_by_pure_dict(state, new)
-    nnx.update(model.vae, state)
 
 
 def evaluate(
@@ -103,8 +68,14 @@ def evaluate(
             it.close()
 
 
-def run(cfg: PretrainConfig, progress: bool = True, stop_at: int | None = None) -> dict[str, Any]:
-    """Train (or resume) TPP; returns the last train and eval metrics and the checkpoint dir.
+def run(
+    cfg: PretrainConfig,
+    progress: bool = True,
+    stop_at: int | None = None,
+    return_state: bool = False,
+) -> dict[str, Any]:
+    """Train (or resume) TPP; returns the last train and eval metrics and the checkpoint dir
+    (and, with ``return_state``, the final train state under ``"state"``).
 
     ``stop_at`` ends this invocation early at that step (with a checkpoint), as a preemption
     would; the schedule still targets ``trainer.max_steps``. Raises
@@ -127,7 +98,7 @@ def run(cfg: PretrainConfig, progress: bool = True, stop_at: int | None = None) 
     try:
         ckpt = Checkpointer(run_dir, cfg.trainer.keep_checkpoints)
         try:
-            return _train(cfg, run_dir, ckpt, progress, stop_at)
+            return _train(cfg, run_dir, ckpt, progress, stop_at, return_state)
         finally:
             ckpt.close()
     finally:
@@ -147,7 +118,12 @@ def _saved_config(ckpt: Checkpointer, run_dir: Path) -> tuple[int | None, dict, 
 
 
 def _train(
-    cfg: PretrainConfig, run_dir: Path, ckpt: Checkpointer, progress: bool, stop_at: int | None
+    cfg: PretrainConfig,
+    run_dir: Path,
+    ckpt: Checkpointer,
+    progress: bool,
+    stop_at: int | None,
+    return_state: bool = False,
 ) -> dict[str, Any]:
     tr = cfg.trainer
     primary = jax.process_index() == 0
@@ -288,7 +264,7 @@ def _train(
         logger.close()
         if hasattr(data_it, "close"):
             data_it.close()
-    return {
+    out = {
         "step": step,
         "train": last_train,
         "eval": last_eval,
@@ -296,6 +272,9 @@ def _train(
         "data_path": str(data_path),
         "acceptance_rate": info["acceptance_rate"],
     }
+    if return_state:
+        out["state"] = state
+    return out
 
 
 def _jsonable(x: Any) -> Any:

@@ -28,7 +28,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from exumi_jax.config import ConfigError
+from exumi_jax.cli import ConfigError
 
 try:
     import fcntl

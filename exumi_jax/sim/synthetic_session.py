@@ -24,16 +24,16 @@ import numpy as np
 
 from exumi_jax import geometry
 from exumi_jax.assets import SENSOR_LEFT
-from exumi_jax.data.synthetic_sweep import (
+from exumi_jax.data.video_meta import set_mp4_creation_time
+from exumi_jax.hw.as5600 import FULL_TURN, GripperCalibration
+from exumi_jax.hw.controller import ControllerTransform
+from exumi_jax.hw.streams import NpzChunkWriter, VideoChunkWriter
+from exumi_jax.sim.synthetic_sweep import (
     SweepConfig,
     board_times,
     render_sweep_video,
     sweep_motion,
 )
-from exumi_jax.data.video_meta import set_mp4_creation_time
-from exumi_jax.hw.as5600 import FULL_TURN, GripperCalibration
-from exumi_jax.hw.controller import ControllerTransform
-from exumi_jax.hw.streams import NpzChunkWriter, VideoChunkWriter
 
 __all__ = ["SessionConfig", "SessionTruth", "make_session"]
 

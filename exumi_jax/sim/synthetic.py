@@ -1,10 +1,10 @@
 """Synthetic play data: episodes rendered from simulated contact, written to a dataset store.
 
 One episode = one object on the table and a scripted play (or pick-and-place) session with it
-(:mod:`exumi_jax.data.play`). Each frame renders both 9DTact pads with the physical sensor
-model (:mod:`exumi_jax.data.sensor_model`) over the real reference frame, turns them into the
+(:mod:`exumi_jax.sim.play`). Each frame renders both 9DTact pads with the physical sensor
+model (:mod:`exumi_jax.sim.sensor_model`) over the real reference frame, turns them into the
 3-channel representation, combines left|right into ``tactile_combined`` ``(R, R, 3)``, and
-renders the wrist camera (:mod:`exumi_jax.data.scene`). Ground-truth labels for probes:
+renders the wrist camera (:mod:`exumi_jax.sim.scene`). Ground-truth labels for probes:
 
 | key | shape | meaning |
 |---|---|---|
@@ -30,11 +30,11 @@ from tqdm import tqdm
 from exumi_jax import geometry
 from exumi_jax.assets import SENSOR_LEFT
 from exumi_jax.data import tactile
-from exumi_jax.data.play import PlaySimulator
 from exumi_jax.data.replace import staged_output
-from exumi_jax.data.scene import OBJECT_KINDS, WristCamera, sample_object
-from exumi_jax.data.sensor_model import SensorModel
 from exumi_jax.data.store import create_dataset
+from exumi_jax.sim.play import PlaySimulator
+from exumi_jax.sim.scene import OBJECT_KINDS, WristCamera, sample_object
+from exumi_jax.sim.sensor_model import SensorModel
 
 __all__ = [
     "SyntheticConfig",

@@ -8,7 +8,7 @@ geometry of the fingers (TCP pose + width, i.e. the actions) and the object, so 
 gripper on an object starts contact and opening it ends it.
 
 Per frame the simulator yields a :class:`FrameState`: TCP pose, width, object pose and the two
-pad :class:`~exumi_jax.data.sensor_model.Contact` descriptions (left, right), with tangential
+pad :class:`~exumi_jax.sim.sensor_model.Contact` descriptions (left, right), with tangential
 loads from gravity (object lifted), table friction (object dragged or twisted on the table)
 or rubbing (sliding the pads over a fixed object). Slip reported by the gel model moves the
 object in the grip.
@@ -21,8 +21,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from exumi_jax.data.scene import PAD_HALF, SceneObject, object_rotation
-from exumi_jax.data.sensor_model import Contact, ContactState
+from exumi_jax.sim.scene import PAD_HALF, SceneObject, object_rotation
+from exumi_jax.sim.sensor_model import Contact, ContactState
 
 __all__ = ["FrameState", "PlaySimulator", "tcp_rotation"]
 

@@ -16,7 +16,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 from exumi_jax.data.stats import cache_root
-from exumi_jax.data.synthetic import GENERATOR_VERSION, SyntheticConfig, generate_dataset
+from exumi_jax.sim.synthetic import GENERATOR_VERSION, SyntheticConfig, generate_dataset
 
 __all__ = ["DataConfig", "resolve_dataset", "default_cache_dir"]
 

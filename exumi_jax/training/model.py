@@ -1,0 +1,110 @@
+"""Building TPP from a config, loading VAE weights, and loading a trained run back.
+
+    model, normalizer, cfg = load_run("runs/pretrain_tiny_full")    # EMA weights, newest step
+    z = model.encode_tactile(history)       # (B, 4, H, W, 3) float32 in [0, 1] -> features
+
+``load_run`` is what the probes, the policy and the export use: it reads only the run's
+checkpoint (the saved config, the action statistics and the train state), never the dataset or
+``model.vae_weights`` (the checkpoint holds the trained VAE).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import orbax.checkpoint as ocp
+from flax import nnx
+
+from exumi_jax.cli import to_dataclass
+from exumi_jax.data.stats import ActionNormalizer
+from exumi_jax.models.tpp import TPP
+from exumi_jax.training.config import PretrainConfig, tpp_config
+from exumi_jax.training.state import init_state, make_optimizer
+from exumi_jax.training.step import ModelBinder
+
+__all__ = ["build_model", "load_vae_params", "model_with_params", "load_run"]
+
+
+def build_model(cfg: PretrainConfig, vae_weights: bool = True) -> TPP:
+    """A freshly initialised TPP for ``cfg`` (seeded by ``cfg.trainer.seed``; computing in
+    ``cfg.trainer.compute_dtype``), with ``cfg.model.vae_weights`` loaded when given and
+    ``vae_weights`` is on."""
+    dtype = jnp.bfloat16 if cfg.trainer.compute_dtype == "bfloat16" else None
+    model = TPP(tpp_config(cfg), rngs=nnx.Rngs(cfg.trainer.seed), dtype=dtype)
+    if vae_weights and cfg.model.vae_weights:
+        load_vae_params(model, cfg.model.vae_weights)
+    return model
+
+
+def _name(path_keys) -> str:
+    return "/".join(str(getattr(k, "key", k)) for k in path_keys)
+
+
+def load_vae_params(model: TPP, path: str) -> None:
+    """Load VAE weights from a local ``.npz`` of flattened ``a/b/c`` parameter paths."""
+    p = Path(path)
+    if not p.exists():
+        raise FileNotFoundError(f"VAE weights {p} not found (weights are never downloaded)")
+    flat = dict(np.load(p))
+    state = nnx.state(model.vae, nnx.Param)
+    pure = nnx.to_pure_dict(state)
+    leaves = jax.tree_util.tree_flatten_with_path(pure)[0]
+    missing = [_name(keys) for keys, _ in leaves if _name(keys) not in flat]
+    if missing:
+        raise KeyError(
+            f"{p}: missing VAE parameters {missing[:5]} (+{max(len(missing) - 5, 0)} more)"
+        )
+    new = jax.tree_util.tree_map_with_path(
+        lambda kp, x: jnp.asarray(flat[_name(kp)], x.dtype), pure
+    )
+    nnx.replace_by_pure_dict(state, new)
+    nnx.update(model.vae, state)
+
+
+def model_with_params(cfg: PretrainConfig, params: Any) -> TPP:
+    """The TPP of ``cfg`` holding ``params`` (a pure parameter dict, e.g. a train state's
+    ``"ema"``)."""
+    model = build_model(cfg, vae_weights=False)
+    graphdef, template, rest = nnx.split(model, nnx.Param, ...)
+    return ModelBinder(graphdef, template, rest)(jax.device_get(params))
+
+
+def load_run(
+    run_dir: str | Path, step: int | None = None
+) -> tuple[TPP, ActionNormalizer, PretrainConfig]:
+    """``(model with the EMA weights, action normalizer, config)`` of a pretraining run at
+    ``step`` (None = its newest checkpoint).
+
+    The config is the one the run trained with, bound to :class:`PretrainConfig` (a key this
+    version no longer knows is an error naming it). Raises ``FileNotFoundError`` when
+    ``run_dir`` has no checkpoint (or not ``step``)."""
+    ckpt_dir = Path(run_dir).resolve() / "checkpoints"
+    steps = sorted(ocp.utils.checkpoint_steps(ckpt_dir)) if ckpt_dir.is_dir() else []
+    if not steps:
+        raise FileNotFoundError(f"{run_dir}: no checkpoint under {ckpt_dir}")
+    if step is None:
+        step = steps[-1]
+    elif step not in steps:
+        raise FileNotFoundError(f"{run_dir}: no checkpoint at step {step} (have {steps})")
+    manager = ocp.CheckpointManager(ckpt_dir, options=ocp.CheckpointManagerOptions(create=False))
+    try:
+        meta = manager.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
+        cfg = to_dataclass(meta["config"], PretrainConfig)
+        model = build_model(cfg, vae_weights=False)
+        _, template, _ = nnx.split(model, nnx.Param, ...)
+        tx = make_optimizer(cfg.trainer.optim(), nnx.to_pure_dict(template))
+        abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, init_state(model, tx, 0)[2])
+        state = manager.restore(
+            step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract))
+        )["state"]
+    finally:
+        manager.close()
+    return (
+        model_with_params(cfg, state["ema"]),
+        ActionNormalizer.from_dict(meta["action_stats"]),
+        cfg,
+    )

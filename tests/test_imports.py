@@ -1,0 +1,67 @@
+"""The import rule of docs/design.md, read from the source (no import is executed)."""
+
+import ast
+from pathlib import Path
+
+PACKAGE = Path(__file__).resolve().parents[1] / "exumi_jax"
+
+# package part -> the parts of exumi_jax it may import ("" = the package root: __version__)
+ALLOWED = {
+    "geometry": set(),
+    "xla_flags": set(),
+    "host_malloc": set(),
+    "assets": set(),
+    "cli": set(),
+    "hw": {"", "geometry", "hw"},
+    "data": {"geometry", "hw", "data"},
+    "sim": {"geometry", "assets", "hw", "data", "sim"},
+    "models": {"models"},
+    "training": {"cli", "data", "models", "training", "sim"},
+}
+# training reaches sim only through the default-dataset resolver
+TRAINING_SIM = {"exumi_jax.sim.default_dataset"}
+
+
+def _imports(path: Path) -> list[tuple[str, int]]:
+    """``(module, line)`` of every ``exumi_jax`` import in ``path`` (``from exumi_jax import x``
+    gives ``exumi_jax.x``)."""
+    out = []
+    for node in ast.walk(ast.parse(path.read_text(), str(path))):
+        if isinstance(node, ast.Import):
+            out += [(a.name, node.lineno) for a in node.names]
+        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+            if node.module == "exumi_jax":
+                out += [(f"exumi_jax.{a.name}", node.lineno) for a in node.names]
+            else:
+                out.append((node.module, node.lineno))
+    return [(m, line) for m, line in out if m == "exumi_jax" or m.startswith("exumi_jax.")]
+
+
+def _part(module: str) -> str:
+    parts = module.split(".")
+    return parts[1] if len(parts) > 1 else ""
+
+
+def test_every_module_imports_only_downwards():
+    problems = []
+    for path in sorted(PACKAGE.rglob("*.py")):
+        rel = path.relative_to(PACKAGE)
+        part = rel.parts[0].removesuffix(".py")
+        if part == "__init__":
+            continue
+        assert part in ALLOWED, f"{rel}: a new part of the package; add it to ALLOWED"
+        for module, line in _imports(path):
+            target = _part(module)
+            if target == "__version__":
+                target = ""
+            if target not in ALLOWED[part]:
+                problems.append(f"{rel}:{line} imports {module}")
+            elif part == "training" and target == "sim" and module not in TRAINING_SIM:
+                problems.append(f"{rel}:{line} imports {module} (only {TRAINING_SIM})")
+    assert not problems, "\n".join(problems)
+
+
+def test_the_rule_sees_a_violation(tmp_path):
+    bad = tmp_path / "x.py"
+    bad.write_text("from exumi_jax.training.state import init_state\nimport exumi_jax.sim.play\n")
+    assert [_part(m) for m, _ in _imports(bad)] == ["training", "sim"]
