@@ -137,7 +137,7 @@ def child(model_name: str, batch: int, steps: int, dtype: str, mu_dtype: str) ->
     }
     _, template, _ = nnx.split(model, nnx.Param, ...)
     n_params = sum(x.size for x in jax.tree.leaves(nnx.to_pure_dict(template)))
-    tx = make_optimizer(OptimConfig(mu_dtype=mu_dtype), nnx.to_pure_dict(template))
+    tx = make_optimizer(OptimConfig(adam_mu_dtype=mu_dtype), nnx.to_pure_dict(template))
     graphdef, rest, state = init_state(model, tx, 0)
     del model
     release_host_memory(clear_jax_caches=True)  # as the training loop does after init
@@ -236,13 +236,16 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--model", default="paper")
     ap.add_argument("--batch", type=int, nargs="+", default=[1, 8])
-    ap.add_argument("--steps", type=int, default=3)
+    # the first steps after the compile run faster than the steady state (tiny, batch 16: 0.45 s
+    # for steps 2-3, 0.78 s median over 20), so the small models need a dozen
+    ap.add_argument("--steps", type=int, default=0, help="0: 3 at model=paper, else 12")
     ap.add_argument("--dtype", default="float32", choices=["float32", "bfloat16"])
     ap.add_argument("--mu-dtype", default="float32", choices=["float32", "bfloat16"])
     ap.add_argument("--loader", action="store_true")
     ap.add_argument("--breakdown", action="store_true", help="time each part of the step alone")
     ap.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args()
+    args.steps = args.steps or (3 if args.model == "paper" else 12)
     if args.child:
         if args.breakdown:
             print(
@@ -308,4 +311,7 @@ def main() -> None:
 
 
 if __name__ == "__main__":
+    from exumi_jax.host_malloc import reexec_with_malloc_tunables
+
+    reexec_with_malloc_tunables()  # as experiments.pretrain does; the children inherit them
     main()

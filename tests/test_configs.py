@@ -43,6 +43,25 @@ def _assert_bound(raw: dict, obj, where: str) -> None:
             assert got == want, f"{where}.{key}: YAML {want!r}, bound {got!r}"
 
 
+def _restated(raw: dict, obj, where: str) -> list[str]:
+    out = []
+    for key, want in raw.items():
+        got = getattr(obj, key)
+        if isinstance(want, dict):
+            out += _restated(want, got, f"{where}.{key}")
+        elif key != "name" and (list(got) if isinstance(got, tuple) else got) == want:
+            out.append(f"{where}.{key}: {want!r}")
+    return out
+
+
+@pytest.mark.parametrize("group, name", PRESETS)
+def test_presets_hold_only_what_differs_from_the_schema(group, name):
+    """One config truth: a preset that restated a schema default would silently keep the old
+    value when the default changes."""
+    raw = yaml.safe_load((CONFIGS / group / f"{name}.yaml").read_text()) or {}
+    assert not _restated(raw, getattr(PretrainConfig(), group), group)
+
+
 def test_groups_exist_with_tiny_presets():
     for group in ("data", "model", "trainer", "ablation"):
         assert (CONFIGS / group).is_dir(), group
@@ -65,7 +84,7 @@ def test_every_preset_composes_binds_and_validates(group, name):
     (TPP config, optimizer config) validate."""
     override = f"+ablation={name}" if group == "ablation" else f"{group}={name}"
     cfg = compose_pretrain(override)
-    raw = yaml.safe_load((CONFIGS / group / f"{name}.yaml").read_text())
+    raw = yaml.safe_load((CONFIGS / group / f"{name}.yaml").read_text()) or {}  # {}: all defaults
     _assert_bound(raw, getattr(cfg, group), group)
     if group in ("model", "ablation"):
         assert getattr(cfg, group).name == name
@@ -170,10 +189,11 @@ def test_ablations_switch_inputs_only():
     }
     assert {n for g, n in PRESETS if g == "ablation"} == set(expected)
     for name, flags in expected.items():
-        cfg = yaml.safe_load((CONFIGS / "ablation" / f"{name}.yaml").read_text())
-        assert set(cfg) == {"name", "use_history", "use_action", "use_rgb"}
-        assert (cfg["use_history"], cfg["use_action"], cfg["use_rgb"]) == flags
-        assert cfg["name"] == name
+        raw = yaml.safe_load((CONFIGS / "ablation" / f"{name}.yaml").read_text())
+        assert set(raw) <= {"name", "use_history", "use_action", "use_rgb"}
+        cfg = compose_pretrain(f"+ablation={name}").ablation
+        assert (cfg.use_history, cfg.use_action, cfg.use_rgb) == flags
+        assert raw["name"] == cfg.name == name
 
 
 def test_misspelt_keys_are_errors():

@@ -12,11 +12,12 @@ ALLOWED = {
     "host_malloc": set(),
     "assets": set(),
     "cli": set(),
+    "batch": set(),
     "hw": {"", "geometry", "hw"},
-    "data": {"geometry", "hw", "data"},
-    "sim": {"geometry", "assets", "hw", "data", "sim"},
-    "models": {"models"},
-    "training": {"cli", "data", "models", "training", "sim"},
+    "data": {"geometry", "hw", "batch", "data"},
+    "sim": {"geometry", "assets", "hw", "batch", "data", "sim"},
+    "models": {"batch", "models"},  # the batch contract imports nothing
+    "training": {"cli", "batch", "data", "models", "training", "sim"},
 }
 # training reaches sim only through the default-dataset resolver
 TRAINING_SIM = {"exumi_jax.sim.default_dataset"}

@@ -86,8 +86,8 @@ def test_sample_shapes_ranges_and_chunk_geometry(play):
         np.testing.assert_allclose(s["tactile_history"], stored[:4] / 255.0, atol=1e-6)
         np.testing.assert_allclose(s["tactile_future"], stored[4:] / 255.0, atol=1e-6)
     assert len(drawn) > 10  # the 3 earlier history frames are drawn at random, not fixed
-    sym = chunk_dataset(play, seed=0, value_range="symmetric", samples_per_epoch=3)[1]
-    assert sym["tactile_history"].min() >= -1.0 and sym["tactile_history"].min() < 0.0
+    with pytest.raises(TypeError, match="value_range"):  # removed: the models scale [0, 1]
+        chunk_dataset(play, seed=0, value_range="symmetric")
 
 
 def test_resize_to_model_resolution(play):

@@ -18,13 +18,14 @@ from flax import nnx
 
 from exumi_jax.cli import to_dataclass
 from exumi_jax.data.pipeline import chunk_dataset
+from exumi_jax.models.tpp import TPP
 from exumi_jax.sim.synthetic import SyntheticConfig, generate_dataset
 from exumi_jax.training import load_run
 from exumi_jax.training.config import PretrainConfig
 from exumi_jax.training.logger import MetricsLogger
 from exumi_jax.training.model import build_model, model_with_params
 from exumi_jax.training.pretrain import run
-from exumi_jax.training.step import MODEL_KEYS, ModelBinder
+from exumi_jax.training.step import ModelBinder
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY_MODEL = {
@@ -137,7 +138,7 @@ def test_loss_falls_on_tiny_synthetic_data(trained):
 def _val_batch(data, n=4):
     ds = chunk_dataset(str(data), "val", seed=0, resolution=16, rgb_resolution=16)
     assert len(ds) >= n
-    return {k: jnp.asarray(np.stack([ds[i][k] for i in range(n)])) for k in MODEL_KEYS}
+    return {k: jnp.asarray(np.stack([ds[i][k] for i in range(n)])) for k in TPP.batch_keys}
 
 
 def test_trained_model_uses_actions_history_and_rgb(trained, data):
@@ -356,7 +357,7 @@ def test_adam_first_moment_in_bfloat16_and_host_memory_helpers():
     from exumi_jax.training.state import OptimConfig, make_optimizer
 
     params = {"w": jnp.ones((3, 5)), "vae": {"k": jnp.ones((2,))}}
-    tx = make_optimizer(OptimConfig(mu_dtype="bfloat16", warmup_steps=1), params)
+    tx = make_optimizer(OptimConfig(adam_mu_dtype="bfloat16", warmup_steps=1), params)
     state = tx.init(params)
     nodes = jax.tree.leaves(state, is_leaf=lambda s: hasattr(s, "mu"))
     mus = [s.mu for s in nodes if hasattr(s, "mu")]
@@ -367,7 +368,7 @@ def test_adam_first_moment_in_bfloat16_and_host_memory_helpers():
         params = optax.apply_updates(params, updates)
     assert float(params["w"][0, 0]) < 1.0  # it still trains
     with pytest.raises(ValueError, match="mu_dtype"):
-        OptimConfig(mu_dtype="float16")
+        OptimConfig(adam_mu_dtype="float16")
     with pytest.raises(ValueError, match="adam_mu_dtype"):
         to_dataclass({"trainer": {"adam_mu_dtype": "fp8"}}, PretrainConfig)
     assert isinstance(release_host_memory(), bool)

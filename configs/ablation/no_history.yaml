@@ -2,5 +2,3 @@
 # by a learned null embedding. Use with `+ablation=no_history`.
 name: no_history
 use_history: false
-use_action: true
-use_rgb: true

@@ -1,11 +1,6 @@
-# A few short low-resolution episodes for CPU tests (seconds to generate).
-path: ""
-cache_dir: ""
+# A few short low-resolution episodes for CPU tests (seconds to generate). Only what differs
+# from the schema (sim/default_dataset.py::DataConfig, sim/synthetic.py::SyntheticConfig).
 synthetic:
   episodes: 6
-  seed: 0
-  mode: play
   resolution: 32
-  rgb_resolution: 0
-  fps: 30.0
   episode_seconds: 3.0

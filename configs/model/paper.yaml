@@ -1,16 +1,16 @@
 # The paper's shapes: 224 x 224 tactile, KL-F16 VAE (14 x 14 x 16 latents, 128 base channels),
 # 12 + 12 transformer layers of width 768, per-token MLP head 6 x 1024.
-name: paper
-resolution: 224
-rgb_resolution: 224
-vae: {base_channels: 128, channel_mult: [1, 1, 2, 2, 4], latent_channels: 16, blocks: 1, remat: true}
-fusion: {width: 768, depth: 12, decoder_depth: 12, heads: 12, patch_size: 1, max_mask_ratio: 0.5, max_offset: 64, remat: true}
-diffusion: {width: 1024, depth: 6, train_steps: 1000, sample_steps: 100}
-rgb_width: 64
 # memory: fusion.remat recomputes each transformer layer inside a rolled lax.scan, vae.remat each
 # tactile frame's VAE pass (one frame's activations at a time in the backward pass); on CPU the
 # latter relies on the memory-minimising scheduler set by exumi_jax/xla_flags.py
 # per step: the pixel loss on 1 random future frame and the VAE's own loss on 1 history frame
 # (every frame is covered over steps); the full-resolution VAE decoder dominates the step
+name: paper
+resolution: 224
+rgb_resolution: 224
+vae: {base_channels: 128, channel_mult: [1, 1, 2, 2, 4], latent_channels: 16, remat: true}
+fusion: {width: 768, depth: 12, decoder_depth: 12, heads: 12, remat: true}
+diffusion: {width: 1024, depth: 6, sample_steps: 100}
+rgb_width: 64
 recon_frames: 1
 vae_recon_frames: 1

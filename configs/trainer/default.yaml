@@ -1,18 +1,4 @@
-# Schema: exumi_jax/training/config.py::TrainerConfig
-seed: 0
-max_steps: 1000
-batch_size: 16
-eval_every: 500
-checkpoint_every: 250
-log_every: 10
-lr: 1.0e-3
-warmup_steps: 50
-weight_decay: 0.05
-grad_clip: 1.0
-ema_decay: 0.995
-train_vae: true
-compute_dtype: float32
-adam_mu_dtype: float32  # bfloat16: Adam's first moment in bf16, 2 bytes/parameter less
-num_workers: 0
-eval_batches: 0  # 0 = the whole fixed validation set (256 chunks = 32 batches of 8 by default)
-eval_sample_steps: 10
+# Every value comes from the schema,
+# exumi_jax/training/config.py::TrainerConfig (1,000 steps of batch 16 at lr 1e-3, warmup 50,
+# eval every 500, checkpoint every 250, EMA 0.995, the whole fixed validation set per eval).
+# Override any key on the command line, e.g. trainer.max_steps=5000 trainer.batch_size=32.

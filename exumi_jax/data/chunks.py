@@ -27,6 +27,7 @@ import numpy as np
 from scipy.special import comb
 
 from exumi_jax import geometry
+from exumi_jax.batch import CHUNK_FRAMES, HISTORY_FRAMES
 
 __all__ = [
     "ChunkConfig",
@@ -41,8 +42,8 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
-WINDOW = 8
-HISTORY = 4
+WINDOW = CHUNK_FRAMES  # tactile steps per chunk (exumi_jax.batch)
+HISTORY = HISTORY_FRAMES
 LOWDIM = ("robot0_eef_pos", "robot0_eef_rot_axis_angle", "robot0_gripper_width")
 
 

@@ -21,7 +21,8 @@ in the same order (round robin over the val episodes, so batch neighbours differ
 loader pads its last batch with copies of the first chunks, flagged ``valid = False``, so no
 chunk is dropped and every batch has the same shape.
 
-Sample keys (float images in [0, 1], or [-1, 1] with ``value_range="symmetric"``):
+Sample keys (float images in [0, 1]: the models scale them themselves; the model inputs are the
+batch contract of :mod:`exumi_jax.batch`):
 
 | key | shape | meaning |
 |---|---|---|
@@ -79,7 +80,6 @@ class PipelineConfig(ChunkConfig):
     Attributes:
       resolution: model side for tactile images, px (0 = as stored).
       rgb_resolution: model side for the RGB frame, px (0 = as stored).
-      value_range: ``"unit"`` ([0, 1]) or ``"symmetric"`` ([-1, 1]).
       augment: colour jitter on RGB (train split only; tactile frames are never augmented:
         a shift or flip changes where the contact is).
       jitter: brightness / contrast / saturation amplitude of the RGB jitter.
@@ -89,27 +89,20 @@ class PipelineConfig(ChunkConfig):
 
     resolution: int = 0
     rgb_resolution: int = 0
-    value_range: str = "unit"
     augment: bool = True
     jitter: float = 0.2
     normalize_actions: bool = True
     samples_per_epoch: int = 0
 
-    def __post_init__(self) -> None:
-        super().__post_init__()
-        if self.value_range not in ("unit", "symmetric"):
-            raise ValueError(f"value_range must be 'unit' or 'symmetric', got {self.value_range!r}")
 
-
-def _to_float(img: np.ndarray, side: int, value_range: str) -> np.ndarray:
-    """uint8 ``(..., H, W, 3)`` -> float32 in the value range, resized to ``side`` (0 = keep)."""
+def _to_float(img: np.ndarray, side: int) -> np.ndarray:
+    """uint8 ``(..., H, W, 3)`` -> float32 in [0, 1], resized to ``side`` (0 = keep)."""
     if side and img.shape[-3:-1] != (side, side):
         flat = img.reshape((-1,) + img.shape[-3:])
         interp = cv2.INTER_AREA if img.shape[-3] > side else cv2.INTER_LINEAR
         flat = np.stack([cv2.resize(f, (side, side), interpolation=interp) for f in flat])
         img = flat.reshape(img.shape[:-3] + flat.shape[1:])
-    out = img.astype(np.float32) / 255.0
-    return out * 2.0 - 1.0 if value_range == "symmetric" else out
+    return img.astype(np.float32) / 255.0
 
 
 def _colour_jitter(rgb: np.ndarray, rng: np.random.Generator, amount: float) -> np.ndarray:
@@ -183,12 +176,10 @@ class ChunkSampler:
         actions = chunk_actions(self._lowdim, e0, start, cfg)
         if cfg.normalize_actions:
             actions = self.normalizer.normalize(actions)
-        tac_f = _to_float(tac, cfg.resolution, "unit")
-        rgb_f = _to_float(rgb, cfg.rgb_resolution, "unit")
+        tac_f = _to_float(tac, cfg.resolution)
+        rgb_f = _to_float(rgb, cfg.rgb_resolution)
         if cfg.augment and self.split == "train":
             rgb_f = _colour_jitter(rgb_f, rng, cfg.jitter)
-        if cfg.value_range == "symmetric":
-            tac_f, rgb_f = tac_f * 2 - 1, rgb_f * 2 - 1
         return {
             "tactile_history": tac_f[:HISTORY],
             "tactile_future": tac_f[HISTORY:],

@@ -25,6 +25,7 @@ import jax.numpy as jnp
 from einops import rearrange
 from flax import nnx
 
+from exumi_jax.batch import ACTION_DIM, FUTURE_FRAMES, HISTORY_FRAMES
 from exumi_jax.models.layers import BlockStack, Mlp, TransformerBlock
 
 __all__ = ["FusionConfig", "FusionTransformer"]
@@ -66,7 +67,7 @@ class FusionTransformer(nnx.Module):
         tokens_per_frame: int,
         num_actions: int,
         cfg: FusionConfig,
-        future_frames: int = 4,
+        future_frames: int = FUTURE_FRAMES,
         *,
         rngs: nnx.Rngs,
         dtype=None,
@@ -75,7 +76,7 @@ class FusionTransformer(nnx.Module):
         self.cfg = cfg
         self.n = tokens_per_frame
         self.tok_in = nnx.Linear(token_dim, d, rngs=rngs, dtype=dtype)
-        self.act_in = Mlp(10, d, d, rngs=rngs, dtype=dtype)
+        self.act_in = Mlp(ACTION_DIM, d, d, rngs=rngs, dtype=dtype)
         self.spatial = _init((tokens_per_frame, d), rngs)
         self.temporal = _init((2 * cfg.max_offset + 1, d), rngs)
         self.action_pos = _init((num_actions, d), rngs)
@@ -154,7 +155,7 @@ class FusionTransformer(nnx.Module):
         return self.enc_norm(self.encoder(x))
 
     def decode(
-        self, enc: jax.Array, future_offsets: jax.Array, history_frames: int = 4
+        self, enc: jax.Array, future_offsets: jax.Array, history_frames: int = HISTORY_FRAMES
     ) -> jax.Array:
         """Conditioning ``(B, T_f N, D)`` for every future token, from the encoder tokens
         ``[rgb, history (history_frames N), actions]``."""

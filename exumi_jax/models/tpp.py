@@ -3,7 +3,8 @@
 Predict the 4 future tactile frames from 4 history frames, the action sequence and the current
 RGB frame: VAE latents -> masked fusion transformer -> per-token latent diffusion head.
 
-Batch (from :mod:`exumi_jax.data.pipeline`; images in [0, 1]):
+Batch (the contract of :mod:`exumi_jax.batch`, made by :mod:`exumi_jax.data.pipeline`; images in
+[0, 1]):
   ``tactile_history (B, 4, H, W, 3)``, ``tactile_future (B, 4, H, W, 3)``, ``actions (B, A, 10)``,
   ``rgb (B, H', W', 3)``, ``frame_indices (B, 8)`` (history then future frame of the episode).
 
@@ -42,6 +43,14 @@ import jax.numpy as jnp
 from einops import rearrange
 from flax import nnx
 
+from exumi_jax.batch import (
+    ACTION_DIM,
+    CHUNK_FRAMES,
+    CURRENT,
+    FUTURE_FRAMES,
+    HISTORY_FRAMES,
+    TPP_KEYS,
+)
 from exumi_jax.models.diffusion import CosineSchedule, DenoiserMLP, DiffusionConfig, ddim_sample
 from exumi_jax.models.fusion import FusionConfig, FusionTransformer
 from exumi_jax.models.layers import scan_frames
@@ -148,6 +157,8 @@ class RGBEncoder(nnx.Module):
 
 
 class TPP(nnx.Module):
+    batch_keys = TPP_KEYS  # what loss / predict read from a batch (exumi_jax.batch)
+
     def __init__(self, cfg: TPPConfig, *, rngs: nnx.Rngs, dtype=None):
         self.cfg = cfg
         p = cfg.fusion.patch_size
@@ -200,8 +211,9 @@ class TPP(nnx.Module):
     @staticmethod
     def offsets(frame_indices: jax.Array) -> tuple[jax.Array, jax.Array]:
         """History and future frame offsets ``(B, 4)`` each, relative to the current frame."""
-        current = frame_indices[:, 3:4]
-        return frame_indices[:, :4] - current, frame_indices[:, 4:] - current
+        current = frame_indices[:, CURRENT : CURRENT + 1]
+        h = HISTORY_FRAMES
+        return frame_indices[:, :h] - current, frame_indices[:, h:] - current
 
     def _condition(self, hist_tokens, batch, mask_key=None) -> jax.Array:
         cfg = self.cfg
@@ -275,8 +287,9 @@ class TPP(nnx.Module):
         mean_f, _ = jax.lax.stop_gradient(self._encode_frames(fut))
         # the VAE's own reconstruction on a random subset of the history frames: the decoder at
         # full resolution is the most expensive part of the step; over steps every frame is seen
-        nv = cfg.vae_recon_frames if 0 < cfg.vae_recon_frames < 4 else 4
-        pick = jax.random.permutation(k_pick, 4)[:nv]
+        nh = HISTORY_FRAMES
+        nv = cfg.vae_recon_frames if 0 < cfg.vae_recon_frames < nh else nh
+        pick = jax.random.permutation(k_pick, nh)[:nv]
         z_h = VAE.sample(mean_h[:, pick], logvar_h[:, pick], jax.random.fold_in(k_z, 1))
         vae_recon = jnp.mean(jnp.square(self._decode_frames(z_h) - hist[:, pick]))
         kl = kl_divergence(
@@ -286,7 +299,7 @@ class TPP(nnx.Module):
         # the target is the posterior *mean*: the jointly trained VAE starts with a posterior std
         # near 1, and a sampled target would be mostly the VAE's own noise. The current frame's
         # latent is a constant here too: a target the encoder could shrink would be a shortcut
-        z_cur = jax.lax.stop_gradient(mean_h[:, 3:4])
+        z_cur = jax.lax.stop_gradient(mean_h[:, CURRENT : CURRENT + 1])
         raw = self.latents_to_target(mean_f, z_cur)
         scale = self.target_scale()
         x0 = self.to_tokens(raw / scale)
@@ -301,10 +314,11 @@ class TPP(nnx.Module):
         diffusion = jnp.mean(jnp.square(out - goal))
         x0_hat, _ = self.schedule.split(x_t, t, out, pred_type)
         x0_hat = jnp.clip(x0_hat, -cfg.x0_clip, cfg.x0_clip)
-        nr = cfg.recon_frames if 0 < cfg.recon_frames < 4 else 4
-        fr = jax.random.permutation(k_rec, 4)[:nr]
-        z_hat = self.target_to_latents(self.from_tokens(x0_hat, 4)[:, fr] * scale, z_cur)
-        pred = self.decode_prediction(z_hat, z_cur, hist[:, 3:4])
+        nf = FUTURE_FRAMES
+        nr = cfg.recon_frames if 0 < cfg.recon_frames < nf else nf
+        fr = jax.random.permutation(k_rec, nf)[:nr]
+        z_hat = self.target_to_latents(self.from_tokens(x0_hat, nf)[:, fr] * scale, z_cur)
+        pred = self.decode_prediction(z_hat, z_cur, hist[:, CURRENT : CURRENT + 1])
         per_sample = jnp.mean(jnp.square(pred - fut[:, fr]), axis=(1, 2, 3, 4))
         # eps: weight by ab, the high-noise estimates divide by sqrt(ab) ~ 0 and are hopeless;
         # v: the estimate is bounded, and at high noise it is the condition's best guess
@@ -341,7 +355,7 @@ class TPP(nnx.Module):
         hist = batch["tactile_history"]
         mean, _ = self._encode_frames(hist)
         cond = self._condition(self.to_tokens(mean), batch)
-        shape = (mean.shape[0], 4 * self.tokens_per_frame, self.token_dim)
+        shape = (mean.shape[0], FUTURE_FRAMES * self.tokens_per_frame, self.token_dim)
         steps = steps or self.cfg.diffusion.sample_steps
         tokens = ddim_sample(
             lambda x, t: self.head(x, t, cond),
@@ -353,9 +367,10 @@ class TPP(nnx.Module):
             temperature=temperature,
             prediction=self.cfg.diffusion.prediction,
         )
-        z_cur = mean[:, 3:4]
-        z = self.target_to_latents(self.from_tokens(tokens, 4) * self.target_scale(), z_cur)
-        return jnp.clip(self.decode_prediction(z, z_cur, hist[:, 3:4]), 0.0, 1.0)
+        z_cur = mean[:, CURRENT : CURRENT + 1]
+        tokens = self.from_tokens(tokens, FUTURE_FRAMES) * self.target_scale()
+        z = self.target_to_latents(tokens, z_cur)
+        return jnp.clip(self.decode_prediction(z, z_cur, hist[:, CURRENT : CURRENT + 1]), 0.0, 1.0)
 
     def encode_tactile(
         self,
@@ -369,13 +384,14 @@ class TPP(nnx.Module):
         b = tactile_history.shape[0]
         mean, _ = self._encode_frames(tactile_history)
         if frame_indices is None:
-            frame_indices = jnp.broadcast_to(jnp.arange(8) - 3, (b, 8))
+            consecutive = jnp.arange(CHUNK_FRAMES) - CURRENT
+            frame_indices = jnp.broadcast_to(consecutive, (b, CHUNK_FRAMES))
         h_off, _ = self.offsets(frame_indices)
         use_action = actions is not None
         if actions is None:
-            actions = jnp.zeros((b, self.cfg.num_actions, 10))
+            actions = jnp.zeros((b, self.cfg.num_actions, ACTION_DIM))
         rgb = jnp.broadcast_to(self.null_rgb[...], (b, self.cfg.fusion.width))
         enc = self.fusion.encode(
             self.to_tokens(mean), h_off, actions, rgb, self.cfg.use_history, use_action
         )
-        return self.fusion.pooled(enc, 4 * self.tokens_per_frame)
+        return self.fusion.pooled(enc, HISTORY_FRAMES * self.tokens_per_frame)

@@ -7,6 +7,7 @@ anything is written: a bad value is one :class:`~exumi_jax.cli.ConfigError` line
 from __future__ import annotations
 
 from dataclasses import dataclass, field, fields
+from typing import ClassVar
 
 from exumi_jax.data.pipeline import PipelineConfig
 from exumi_jax.models.tpp import TPPArchitecture, TPPConfig
@@ -99,21 +100,20 @@ class AblationConfig:
 
 
 @dataclass
-class TrainerConfig:
+class TrainerConfig(OptimConfig):
+    """``configs/trainer/*.yaml``: the optimizer's settings (:class:`OptimConfig`, whose
+    defaults these are: ``lr``, ``warmup_steps``, ``max_steps``, ``weight_decay``, ``grad_clip``,
+    ``train_vae``, ``adam_mu_dtype``) and the loop's."""
+
+    _where: ClassVar[str] = "trainer."
+
     seed: int = 0
-    max_steps: int = 1000
     batch_size: int = 16
     eval_every: int = 500
     checkpoint_every: int = 250
     log_every: int = 10
-    lr: float = 1e-3
-    warmup_steps: int = 50
-    weight_decay: float = 0.05
-    grad_clip: float = 1.0
     ema_decay: float = 0.995
-    train_vae: bool = True
     compute_dtype: str = "float32"
-    adam_mu_dtype: str = "float32"  # "bfloat16": Adam's first moment in bf16 (-2 bytes/param)
     num_workers: int = 0
     num_devices: int = 0  # 0 = all local devices
     eval_batches: int = 0  # 0 = the whole fixed validation set
@@ -121,29 +121,25 @@ class TrainerConfig:
     keep_checkpoints: int = 3
 
     def optim(self) -> OptimConfig:
-        return OptimConfig(
-            lr=self.lr,
-            warmup_steps=self.warmup_steps,
-            max_steps=self.max_steps,
-            weight_decay=self.weight_decay,
-            grad_clip=self.grad_clip,
-            train_vae=self.train_vae,
-            mu_dtype=self.adam_mu_dtype,
-        )
+        """The optimizer's part, as its own config."""
+        return OptimConfig(**{f.name: getattr(self, f.name) for f in fields(OptimConfig)})
 
     def __post_init__(self) -> None:
         p = []
-        for key in ("compute_dtype", "adam_mu_dtype"):
-            if getattr(self, key) not in ("float32", "bfloat16"):
-                p.append(f"trainer.{key} must be float32 or bfloat16, got {getattr(self, key)!r}")
+        try:
+            super().__post_init__()
+        except ValueError as err:
+            p.append(str(err))
+        if self.compute_dtype not in ("float32", "bfloat16"):
+            p.append(
+                f"trainer.compute_dtype must be float32 or bfloat16, got {self.compute_dtype!r}"
+            )
         for key, low in (
             ("seed", 0),
-            ("max_steps", 0),
             ("batch_size", 1),
             ("eval_every", 1),
             ("checkpoint_every", 1),
             ("log_every", 1),
-            ("warmup_steps", 0),
             ("num_workers", 0),
             ("num_devices", 0),
             ("eval_batches", 0),
@@ -152,12 +148,6 @@ class TrainerConfig:
         ):
             if getattr(self, key) < low:
                 p.append(f"trainer.{key} must be >= {low}, got {getattr(self, key)}")
-        if not self.lr > 0:
-            p.append(f"trainer.lr must be > 0, got {self.lr}")
-        if self.weight_decay < 0:
-            p.append(f"trainer.weight_decay must be >= 0, got {self.weight_decay}")
-        if not self.grad_clip > 0:
-            p.append(f"trainer.grad_clip must be > 0, got {self.grad_clip}")
         if not 0.0 <= self.ema_decay < 1.0:
             p.append(f"trainer.ema_decay must be in [0, 1), got {self.ema_decay}")
         _raise(p)

@@ -28,6 +28,9 @@ from exumi_jax.training.step import ModelBinder
 
 __all__ = ["build_model", "load_vae_params", "model_with_params", "load_run"]
 
+# keys that runs of earlier versions saved and this version no longer has
+REMOVED_KEYS = (("pipeline", "value_range"),)  # images are always [0, 1] into the models
+
 
 def build_model(cfg: PretrainConfig, vae_weights: bool = True) -> TPP:
     """A freshly initialised TPP for ``cfg`` (seeded by ``cfg.trainer.seed``; computing in
@@ -93,7 +96,10 @@ def load_run(
     manager = ocp.CheckpointManager(ckpt_dir, options=ocp.CheckpointManagerOptions(create=False))
     try:
         meta = manager.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
-        cfg = to_dataclass(meta["config"], PretrainConfig)
+        saved = meta["config"]
+        for section, key in REMOVED_KEYS:
+            saved.get(section, {}).pop(key, None)
+        cfg = to_dataclass(saved, PretrainConfig)
         model = build_model(cfg, vae_weights=False)
         _, template, _ = nnx.split(model, nnx.Param, ...)
         tx = make_optimizer(cfg.trainer.optim(), nnx.to_pure_dict(template))

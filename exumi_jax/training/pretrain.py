@@ -29,6 +29,7 @@ import jax.numpy as jnp
 from flax import nnx
 from tqdm import tqdm
 
+from exumi_jax.batch import TPP_KEYS
 from exumi_jax.data.pipeline import ChunkSource
 from exumi_jax.sim.default_dataset import resolve_dataset
 from exumi_jax.training.checkpoint import Checkpointer
@@ -54,14 +55,14 @@ log = logging.getLogger(__name__)
 
 
 def evaluate(
-    predict, params, loader, mesh, key, max_batches: int, sample=None
+    predict, params, loader, mesh, key, max_batches: int, sample=None, keys=TPP_KEYS
 ) -> tuple[dict[str, Any], tuple | None]:
     """Val pixel MSE of DDIM predictions beside persistence, the mean frame and shuffled actions
     (:mod:`exumi_jax.training.evaluation`); ``max_batches`` 0 = the whole validation set. The
     val loader yields the same fixed chunks in the same order on every call."""
     it = iter(loader)
     try:
-        pairs = ((host, shard_batch(host, mesh)) for host in it)
+        pairs = ((host, shard_batch(host, mesh, keys)) for host in it)
         return evaluate_predictions(predict, params, pairs, key, max_batches or None, sample)
     finally:
         if hasattr(it, "close"):
@@ -174,6 +175,7 @@ def _train(
     optim = tr.optim()
     tx = make_optimizer(optim, nnx.to_pure_dict(template))
     graphdef, rest, state = init_state(model, tx, tr.seed)
+    batch_keys = model.batch_keys  # what the step moves to the devices (exumi_jax.batch)
     del model
     release_host_memory(clear_jax_caches=True)  # the eager initialisers' programs (see memory.py)
     bind = ModelBinder(graphdef, template, rest)
@@ -226,7 +228,7 @@ def _train(
             t0 = time.perf_counter()
             host = next(data_it)
             wait += time.perf_counter() - t0
-            state, metrics = train_step(state, shard_batch(host, mesh))
+            state, metrics = train_step(state, shard_batch(host, mesh, batch_keys))
             if not trimmed:  # that call compiled the step: give the compiler's heap back
                 release_host_memory()
                 trimmed = True
@@ -250,7 +252,14 @@ def _train(
                 wait, t_log, n_log = 0.0, time.perf_counter(), 0
             if val_loader is not None and (step % tr.eval_every == 0 or step == tr.max_steps):
                 last_eval, panel = evaluate(
-                    predict, state["ema"], val_loader, mesh, eval_key, tr.eval_batches, sample
+                    predict,
+                    state["ema"],
+                    val_loader,
+                    mesh,
+                    eval_key,
+                    tr.eval_batches,
+                    sample,
+                    batch_keys,
                 )
                 if last_eval:
                     logger.log(step, last_eval)

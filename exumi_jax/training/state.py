@@ -9,7 +9,7 @@ uninterrupted run would.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, ClassVar
 
 import jax
 import jax.numpy as jnp
@@ -30,19 +30,37 @@ __all__ = [
 
 @dataclass
 class OptimConfig:
-    """AdamW with linear warmup + cosine decay and global-norm clipping."""
+    """AdamW with linear warmup + cosine decay and global-norm clipping.
 
-    lr: float = 3e-4
-    warmup_steps: int = 100
-    max_steps: int = 2000
+    These defaults are the pretraining defaults: :class:`~exumi_jax.training.config.TrainerConfig`
+    extends this class (``trainer.lr`` etc. on the command line), so each value lives here only.
+    """
+
+    _where: ClassVar[str] = ""  # key prefix in error messages ("trainer." in TrainerConfig)
+
+    lr: float = 1e-3
+    warmup_steps: int = 50
+    max_steps: int = 1000
     weight_decay: float = 0.05
     grad_clip: float = 1.0
     train_vae: bool = True
-    mu_dtype: str = "float32"  # Adam's first moment; "bfloat16" saves 2 bytes per parameter
+    adam_mu_dtype: str = "float32"  # Adam's first moment; "bfloat16" saves 2 bytes per parameter
 
     def __post_init__(self) -> None:
-        if self.mu_dtype not in ("float32", "bfloat16"):
-            raise ValueError(f"mu_dtype must be float32 or bfloat16, got {self.mu_dtype!r}")
+        w, p = self._where, []
+        if self.adam_mu_dtype not in ("float32", "bfloat16"):
+            p.append(f"{w}adam_mu_dtype must be float32 or bfloat16, got {self.adam_mu_dtype!r}")
+        if not self.lr > 0:
+            p.append(f"{w}lr must be > 0, got {self.lr}")
+        for key in ("warmup_steps", "max_steps"):
+            if getattr(self, key) < 0:
+                p.append(f"{w}{key} must be >= 0, got {getattr(self, key)}")
+        if self.weight_decay < 0:
+            p.append(f"{w}weight_decay must be >= 0, got {self.weight_decay}")
+        if not self.grad_clip > 0:
+            p.append(f"{w}grad_clip must be > 0, got {self.grad_clip}")
+        if p:
+            raise ValueError("; ".join(p))
 
 
 RUNNING = "running"  # the top-level module of statistics set by the train step, not by Adam
@@ -80,7 +98,7 @@ def make_optimizer(cfg: OptimConfig, params: Any) -> optax.GradientTransformatio
         optax.adamw(
             lr_schedule(cfg),
             weight_decay=cfg.weight_decay,
-            mu_dtype=jnp.bfloat16 if cfg.mu_dtype == "bfloat16" else None,
+            mu_dtype=jnp.bfloat16 if cfg.adam_mu_dtype == "bfloat16" else None,
         ),
     )
     return optax.multi_transform(

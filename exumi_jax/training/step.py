@@ -7,7 +7,7 @@ gradient all-reduce, so one step on N devices equals one step on 1 device for th
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import jax
@@ -18,6 +18,7 @@ from flax import nnx
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
+from exumi_jax.batch import TPP_KEYS
 from exumi_jax.training.state import ema_update, set_running_stats, step_key
 
 __all__ = [
@@ -27,10 +28,7 @@ __all__ = [
     "replicate",
     "make_train_step",
     "make_predict",
-    "MODEL_KEYS",
 ]
-
-MODEL_KEYS = ("tactile_history", "tactile_future", "actions", "rgb", "frame_indices")
 
 
 class ModelBinder:
@@ -54,11 +52,14 @@ def replicate(tree: Any, mesh: Mesh) -> Any:
     return jax.device_put(tree, NamedSharding(mesh, P()))
 
 
-def shard_batch(batch: dict[str, np.ndarray], mesh: Mesh) -> dict[str, jax.Array]:
-    """Model inputs of a host batch, sharded over the ``data`` axis (batch % devices == 0)."""
+def shard_batch(
+    batch: dict[str, np.ndarray], mesh: Mesh, keys: Sequence[str] = TPP_KEYS
+) -> dict[str, jax.Array]:
+    """The model's inputs (``keys``: its ``batch_keys``) of a host batch, sharded over the
+    ``data`` axis (batch % devices == 0); the pipeline's bookkeeping keys stay on the host."""
     n = mesh.devices.size
     out = {}
-    for k in MODEL_KEYS:
+    for k in keys:
         v = np.asarray(batch[k])
         if v.shape[0] % n:
             raise ValueError(f"batch size {v.shape[0]} is not divisible by {n} devices")
