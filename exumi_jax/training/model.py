@@ -68,10 +68,10 @@ def load_vae_params(model: TPP, path: str) -> None:
     nnx.update(model.vae, state)
 
 
-def model_with_params(cfg: PretrainConfig, params: Any) -> TPP:
+def model_with_params(cfg: PretrainConfig, params: Any, model: TPP | None = None) -> TPP:
     """The TPP of ``cfg`` holding ``params`` (a pure parameter dict, e.g. a train state's
-    ``"ema"``)."""
-    model = build_model(cfg, vae_weights=False)
+    ``"ema"``); ``model``: an already built one of ``cfg`` to take the structure from."""
+    model = build_model(cfg, vae_weights=False) if model is None else model
     graphdef, template, rest = nnx.split(model, nnx.Param, ...)
     return ModelBinder(graphdef, template, rest)(jax.device_get(params))
 
@@ -110,7 +110,7 @@ def load_run(
     finally:
         manager.close()
     return (
-        model_with_params(cfg, state["ema"]),
+        model_with_params(cfg, state["ema"], model),  # one model init, not two
         ActionNormalizer.from_dict(meta["action_stats"]),
         cfg,
     )
