@@ -332,3 +332,85 @@ def test_a_one_episode_dataset_trains_without_validation(tmp_path, capsys):
     assert res["step"] == 2 and res["eval"] == {}
     assert "1 episode(s), no validation split" in capsys.readouterr().out
     assert all("val/mse" not in r for r in rows(tmp_path / "run"))
+
+
+class _StartupDone(Exception):
+    """Raised where the model would be built: the data start-up is over."""
+
+
+def test_startup_reads_a_read_only_dataset_once_per_split(tmp_path, monkeypatch, caplog):
+    """``run()``'s data start-up on a dataset made read-only: the store is opened once, each
+    split's chunk index is built once (the action statistics build theirs only on a cache
+    miss), the second start-up says it reused the cache, and the dataset stays byte-identical.
+    """
+    import hashlib
+    import logging
+    import stat
+
+    from exumi_jax.data import pipeline, stats
+    from exumi_jax.training import pretrain
+
+    path = tmp_path / "ro.zarr"
+    generate_dataset(
+        path,
+        SyntheticConfig(episodes=5, seed=2, resolution=16, episode_seconds=2.0),
+        progress=False,
+    )
+
+    def digest():
+        h = hashlib.sha256()
+        for f in sorted(p for p in path.rglob("*") if p.is_file()):
+            h.update(str(f.relative_to(path)).encode() + f.read_bytes())
+        return h.hexdigest()
+
+    calls: dict[str, int] = {}
+
+    def counting(module, name, key):
+        real = getattr(module, name)
+        if isinstance(real, type):
+
+            class Counting(real):
+                def __init__(self, *a, **k):
+                    calls[key] = calls.get(key, 0) + 1
+                    super().__init__(*a, **k)
+
+            monkeypatch.setattr(module, name, Counting)
+        else:
+
+            def wrapper(*a, **k):
+                calls[key] = calls.get(key, 0) + 1
+                return real(*a, **k)
+
+            monkeypatch.setattr(module, name, wrapper)
+
+    counting(pipeline, "open_dataset", "open")
+    counting(pipeline, "ChunkIndex", "split index")
+    counting(stats, "ChunkIndex", "stats index")
+
+    def stop(*a, **k):
+        raise _StartupDone
+
+    monkeypatch.setattr(pretrain, "build_model", stop)
+    monkeypatch.setenv("EXUMI_CACHE", str(tmp_path / "cache"))
+    before = digest()
+    for p in [path, *path.rglob("*")]:
+        p.chmod(p.stat().st_mode & ~(stat.S_IWUSR | stat.S_IWGRP | stat.S_IWOTH))
+    seen = []
+    try:
+        for i in range(2):
+            calls.clear()
+            caplog.clear()
+            with caplog.at_level(logging.INFO, logger="exumi_jax.data.stats"):
+                with pytest.raises(_StartupDone):
+                    run(make_cfg(path, tmp_path / f"run{i}"), progress=False)
+            seen.append((dict(calls), caplog.text))
+    finally:
+        for p in [path, *path.rglob("*")]:
+            p.chmod(p.stat().st_mode | stat.S_IWUSR)
+    (first, log1), (second, log2) = seen
+    assert first == {"open": 1, "split index": 2, "stats index": 1}
+    assert "computed and cached" in log1
+    assert second == {"open": 1, "split index": 2}
+    assert "tactile activity reused from the cache" in log2
+    assert "action statistics reused from the cache" in log2
+    assert digest() == before

@@ -4,14 +4,15 @@ into place on success, and never touch a source or a folder that is not one of o
 from __future__ import annotations
 
 import contextlib
+import json
 import os
 import shutil
 from collections.abc import Iterable, Iterator
 from pathlib import Path
 
-from exumi_jax.data.store import StoreError, require_replaceable
+from exumi_jax.data.zarr_backend import WRITER, StoreError
 
-__all__ = ["staged_output"]
+__all__ = ["staged_output", "is_our_dataset", "require_replaceable"]
 
 
 def _inside(a: Path, b: Path) -> bool:
@@ -67,3 +68,31 @@ def _remove(path: Path) -> None:
         shutil.rmtree(path)
     elif path.exists() or path.is_symlink():
         path.unlink()
+
+
+def is_our_dataset(path: str | os.PathLike) -> bool:
+    """Whether ``path`` is a dataset this code wrote (``written_by`` / format-version attrs)."""
+    path = Path(path)
+    try:
+        if path.is_dir():
+            attrs_file = path / ".zattrs"
+            attrs = json.loads(attrs_file.read_text()) if attrs_file.is_file() else {}
+        elif path.is_file() and path.name.endswith(".zip"):
+            import zipfile
+
+            with zipfile.ZipFile(path) as zf:
+                attrs = json.loads(zf.read(".zattrs")) if ".zattrs" in zf.namelist() else {}
+        else:
+            return False
+    except (OSError, ValueError, KeyError):
+        return False
+    return attrs.get("written_by") == WRITER or "exumi_format_version" in attrs
+
+
+def require_replaceable(out: Path) -> None:
+    """``FileExistsError`` unless ``out`` is a dataset this code wrote."""
+    if not is_our_dataset(out):
+        raise FileExistsError(
+            f"{out} exists and is not a dataset written by exumi_jax; overwrite=true replaces "
+            "only those. Choose another out= or remove it yourself."
+        )

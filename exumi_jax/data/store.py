@@ -44,7 +44,19 @@ import numcodecs
 import numpy as np
 import zarr
 
+from exumi_jax.data.replace import is_our_dataset, require_replaceable
 from exumi_jax.data.schema import EPISODE_KEYS, IMAGE_KEYS, validate_episode
+from exumi_jax.data.zarr_backend import (
+    FORMAT_VERSION,
+    WRITER,
+    MissingChunkError,
+    NonFiniteValueError,
+    StoreError,
+    default_compressor,
+    describe_error,
+    directory_store,
+    open_zarr_store,
+)
 
 __all__ = [
     "DatasetStore",
@@ -60,62 +72,7 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
-FORMAT_VERSION = 1
 LOWDIM_CHUNK = 4096
-WRITER = "exumi_jax"  # attrs["written_by"] of every store this code writes (and may replace)
-
-try:  # JPEG-XL and friends, as used by UMI datasets. Optional at import, required to decode.
-    from imagecodecs.numcodecs import register_codecs as _register_imagecodecs
-
-    _register_imagecodecs()
-except ImportError:  # pragma: no cover - imagecodecs is a pinned dependency
-    pass
-
-
-class StoreError(RuntimeError):
-    """The dataset store is missing, truncated or inconsistent; the message names the path."""
-
-
-class MissingChunkError(StoreError):
-    """A chunk file of a committed frame is missing (an incomplete copy, a deleted file)."""
-
-
-class NonFiniteValueError(StoreError):
-    """A float array holds NaN or inf; the message names the key, episode and frame."""
-
-
-class _StrictChunks:
-    """Store mixin: a chunk that zarr asks for and the store lacks is an error, not zeros.
-
-    zarr v2 reads chunks through ``getitems`` and fills absent ones with the fill value; for a
-    replay buffer every committed frame has its chunk, so an absent one means lost data.
-    """
-
-    label = ""
-
-    def getitems(self, keys, *, contexts):
-        got = super().getitems(keys, contexts=contexts)
-        missing = [k for k in keys if k not in got]
-        if missing:
-            array, _, chunk = missing[0].rpartition("/")
-            raise MissingChunkError(
-                f"{self.label}: {array} chunk {chunk!r} is missing"
-                + (f" (and {len(missing) - 1} more in this read)" if len(missing) > 1 else "")
-                + "; the dataset is incomplete (a partial copy or a deleted file)"
-            )
-        return got
-
-
-class _DirectoryStore(_StrictChunks, zarr.storage.DirectoryStore):
-    pass
-
-
-class _ZipStore(_StrictChunks, zarr.storage.ZipStore):
-    pass
-
-
-def default_compressor() -> numcodecs.abc.Codec:
-    return numcodecs.Blosc(cname="lz4", clevel=5, shuffle=numcodecs.Blosc.NOSHUFFLE)
 
 
 def _matches(spec: Any, arr: zarr.Array) -> bool:
@@ -441,18 +398,6 @@ class DatasetStore:
         self.close()
 
 
-def _open_store(path: Path, mode: str) -> Any:
-    name = path.name
-    if name.endswith(".zip"):
-        if mode != "r":
-            raise StoreError(f"{path}: zip datasets are read-only here; write a directory store")
-        store = _ZipStore(str(path), mode="r")
-    else:
-        store = _DirectoryStore(str(path))
-    store.label = str(path)
-    return store
-
-
 def open_dataset(
     path: str | os.PathLike, mode: str = "r", check_chunks: bool = True
 ) -> DatasetStore:
@@ -468,30 +413,18 @@ def open_dataset(
     if not path.exists():
         raise FileNotFoundError(f"no dataset at {path}")
     try:
-        store = _open_store(path, mode)
+        store = open_zarr_store(path, mode)
         root = zarr.open_group(store=store, mode="r" if mode == "r" else "r+")
     except StoreError:
         raise
     except Exception as err:  # zarr / zipfile raise several types for a broken group
-        raise StoreError(f"{path}: cannot open as a zarr group ({_describe(err)})") from err
+        raise StoreError(f"{path}: cannot open as a zarr group ({describe_error(err)})") from err
     try:
         return DatasetStore(root, path, store, writable=mode == "a", check_chunks=check_chunks)
     except StoreError:
         raise
     except Exception as err:  # a broken .zarray, an unknown codec, ...
-        raise StoreError(f"{path}: cannot read the dataset ({_describe(err)})") from err
-
-
-def _describe(err: BaseException) -> str:
-    """One line for an exception; zarr leaves some messages unformatted (``'%r'`` + args)."""
-    args = getattr(err, "args", ())
-    if len(args) > 1 and isinstance(args[0], str) and "%" in args[0]:
-        try:
-            return f"{type(err).__name__}: {args[0] % tuple(args[1:])}"
-        except (TypeError, ValueError):
-            pass
-    text = str(err).strip().splitlines()
-    return f"{type(err).__name__}: {text[0] if text else ''}".rstrip(": ")
+        raise StoreError(f"{path}: cannot read the dataset ({describe_error(err)})") from err
 
 
 def create_dataset(
@@ -512,8 +445,7 @@ def create_dataset(
         if not overwrite:
             raise FileExistsError(f"{path} exists; pass overwrite=true to replace it")
         require_replaceable(path)
-    store = _DirectoryStore(str(path))
-    store.label = str(path)
+    store = directory_store(path)
     root = zarr.group(store=store, overwrite=True)
     root.require_group("data")
     meta = root.require_group("meta")
@@ -524,32 +456,3 @@ def create_dataset(
         _jsonable({"exumi_format_version": FORMAT_VERSION, "written_by": WRITER, **(attrs or {})})
     )
     return DatasetStore(root, path, store, writable=True, compressor=compressor)
-
-
-# ---------------------------------------------------------------------- safe replacement
-def is_our_dataset(path: str | os.PathLike) -> bool:
-    """Whether ``path`` is a dataset this code wrote (``written_by`` / format-version attrs)."""
-    path = Path(path)
-    try:
-        if path.is_dir():
-            attrs_file = path / ".zattrs"
-            attrs = json.loads(attrs_file.read_text()) if attrs_file.is_file() else {}
-        elif path.is_file() and path.name.endswith(".zip"):
-            import zipfile
-
-            with zipfile.ZipFile(path) as zf:
-                attrs = json.loads(zf.read(".zattrs")) if ".zattrs" in zf.namelist() else {}
-        else:
-            return False
-    except (OSError, ValueError, KeyError):
-        return False
-    return attrs.get("written_by") == WRITER or "exumi_format_version" in attrs
-
-
-def require_replaceable(out: Path) -> None:
-    """``FileExistsError`` unless ``out`` is a dataset this code wrote."""
-    if not is_our_dataset(out):
-        raise FileExistsError(
-            f"{out} exists and is not a dataset written by exumi_jax; overwrite=true replaces "
-            "only those. Choose another out= or remove it yourself."
-        )
