@@ -1,13 +1,18 @@
+import json
 import subprocess
 import sys
 import zipfile
 
+import imagecodecs
+import numcodecs
+import numcodecs.abc
+import numcodecs.registry
 import numpy as np
 import pytest
 import zarr
 from imagecodecs.numcodecs import Jpegxl
 
-from exumi_jax.data.convert import ConvertError, export_umi, import_dataset
+from exumi_jax.data.convert import UMI_JPEGXL_KEYS, ConvertError, export_umi, import_dataset
 from exumi_jax.data.store import create_dataset, open_dataset
 
 
@@ -142,3 +147,146 @@ def test_cli(tmp_path):
         capture_output=True, text=True,
     )  # fmt: skip
     assert r.returncode == 1 and "none.zarr" in r.stderr.strip().splitlines()[-1]
+
+
+class UmiJpegXlStandIn(numcodecs.abc.Codec):
+    """What a UMI / exUMI user's environment registers under imagecodecs' id: the codec class of
+    ``diffusion_policy/codecs/imagecodecs_numcodecs.py`` (UMI d095ba9, exUMI main and tpp),
+    with the same ``__init__`` signature; it decodes with ``imagecodecs.jpegxl_decode``."""
+
+    codec_id = "imagecodecs_jpegxl"
+
+    def __init__(
+        self,
+        level=None,
+        effort=None,
+        distance=None,
+        lossless=None,
+        decodingspeed=None,
+        photometric=None,
+        planar=None,
+        usecontainer=None,
+        index=None,
+        keeporientation=None,
+        numthreads=None,
+    ):
+        self.level, self.lossless, self.numthreads = level, bool(lossless), numthreads
+        self.index, self.keeporientation = index, keeporientation
+
+    def encode(self, buf):  # pragma: no cover - reading only
+        raise NotImplementedError
+
+    def decode(self, buf, out=None):
+        return imagecodecs.jpegxl_decode(
+            buf, index=self.index, keeporientation=self.keeporientation,
+            numthreads=self.numthreads, out=out,
+        )  # fmt: skip
+
+
+@pytest.fixture
+def umi_codec(monkeypatch):
+    """A function that registers the stand-in under imagecodecs' id for the rest of the test,
+    as UMI's import does (zarr builds every array's codec from that registry, for writing too,
+    so the export is written first)."""
+
+    def register():
+        monkeypatch.setitem(
+            numcodecs.registry.codec_registry, "imagecodecs_jpegxl", UmiJpegXlStandIn
+        )
+        return UmiJpegXlStandIn
+
+    return register
+
+
+def _ours(tmp_path, eps, name="ours.zarr", **attrs):
+    store = create_dataset(tmp_path / name, attrs={"fps": 30.0, **attrs})
+    for i, ep in enumerate(eps):
+        ep.setdefault("timestamp", 10.0 * i + np.arange(len(next(iter(ep.values())))) / 30.0)
+        store.append_episode(ep)
+    store.close()
+    return tmp_path / name
+
+
+def test_the_stand_in_refuses_the_config_imagecodecs_writes(umi_codec):
+    """The failure UMI users saw: the installed imagecodecs' own config has keys UMI's class
+    does not take."""
+    config = {k: v for k, v in Jpegxl(level=99).get_config().items() if k != "id"}
+    with pytest.raises(TypeError, match="unexpected keyword"):
+        umi_codec()(**config)
+
+
+@pytest.mark.parametrize("lossless", [False, True])
+@pytest.mark.parametrize("suffix", [".zarr.zip", ".zarr"])
+def test_export_opens_with_umis_codec_class(tmp_path, umi_codec, lossless, suffix):
+    eps = [_episode(n, n) for n in (3, 5)]
+    src = _ours(tmp_path, [dict(e) for e in eps])
+    out = tmp_path / f"umi{suffix}"
+    export_umi(src, out, lossless=lossless, progress=False)
+    umi_codec = umi_codec()
+    store = (
+        zarr.storage.ZipStore(str(out), mode="r")
+        if suffix.endswith(".zip")
+        else zarr.storage.DirectoryStore(str(out))
+    )
+    root = zarr.open_group(store, mode="r")
+    ends = root["meta/episode_ends"][:]
+    assert ends.tolist() == [3, 8]
+    for key in root["data"].array_keys():  # every array reads, as UMI's ReplayBuffer needs
+        arr = root["data"][key]
+        assert arr.shape[0] == ends[-1], key
+        got = arr[:]
+        if key in ("camera0_rgb", "tactile_combined"):
+            assert isinstance(arr.compressor, umi_codec)
+            stored = json.loads(store[f"data/{key}/.zarray"])["compressor"]
+            assert set(stored) == {"id", *UMI_JPEGXL_KEYS}
+            want = np.concatenate([e[key] for e in eps])
+            if key == "tactile_combined":
+                want = want[..., ::-1]
+            if lossless:
+                np.testing.assert_array_equal(got, want)
+            else:  # level 99 re-encodes: close, not equal
+                assert np.abs(got.astype(int) - want).mean() < 8
+    for key in ("robot0_eef_pos", "robot0_gripper_width"):  # low-dim: bit-exact
+        np.testing.assert_array_equal(root["data"][key][:], np.concatenate([e[key] for e in eps]))
+    store.close()
+
+
+def test_demo_poses_come_from_the_source_when_it_has_them(tmp_path):
+    """UMI shares one demo's start / end pose across the episodes cut from it: an export must
+    not replace them with each episode's own first / last pose."""
+    eps = [_episode(n, n) for n in (4, 6)]
+    demo_start = np.array([0.1, 0.2, 0.3, 0.0, 0.1, 0.2])
+    demo_end = np.array([0.4, 0.5, 0.6, 0.3, 0.2, 0.1])
+    for ep in eps:
+        n = len(ep["camera0_rgb"])
+        ep["robot0_demo_start_pose"] = np.tile(demo_start, (n, 1))
+        ep["robot0_demo_end_pose"] = np.tile(demo_end, (n, 1))
+    src = _ours(tmp_path, [dict(e) for e in eps])
+    res = export_umi(src, tmp_path / "umi.zarr.zip", lossless=True, progress=False)
+    assert set(res["demo_poses"].values()) == {"source"}
+    root = zarr.open_group(zarr.storage.ZipStore(str(tmp_path / "umi.zarr.zip"), mode="r"), "r")
+    np.testing.assert_array_equal(
+        root["data/robot0_demo_start_pose"][:], np.tile(demo_start, (10, 1))
+    )
+    np.testing.assert_array_equal(root["data/robot0_demo_end_pose"][:], np.tile(demo_end, (10, 1)))
+    assert root.attrs["demo_poses"]["robot0_demo_end_pose"] == "source"
+    # without them they are computed per episode, and the attrs say so
+    plain = _ours(tmp_path, [_episode(4, 4)], name="plain.zarr")
+    res = export_umi(plain, tmp_path / "plain_umi.zarr", progress=False)
+    assert all(v.startswith("computed") for v in res["demo_poses"].values())
+
+
+@pytest.mark.parametrize(
+    "drop", [["robot0_eef_pos", "robot0_eef_rot_axis_angle", "robot0_gripper_width"],
+             ["robot0_gripper_width"], ["camera0_rgb"]],
+)  # fmt: skip
+def test_a_store_umi_cannot_read_is_refused_and_nothing_is_left(tmp_path, drop):
+    eps = [{k: v for k, v in _episode(n, n).items() if k not in drop} for n in (3, 4)]
+    required = sorted({*eps[0], "timestamp"})
+    src = _ours(tmp_path, eps, required_keys=required)
+    out = tmp_path / "umi.zarr.zip"
+    with pytest.raises(ConvertError) as err:
+        export_umi(src, out, progress=False)
+    msg = str(err.value)
+    assert "\n" not in msg and all(k in msg.split("has no")[1] for k in drop)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ours.zarr"]  # nothing left behind

@@ -59,6 +59,7 @@ def test_recovers_latency_poses_widths_and_tactile(processed):
     assert lat["latency_s"] == report["latency_s"] and (root / "processed" / "latency.png").exists()
     ds = open_dataset(out)
     assert ds.num_episodes == 2
+    assert ds.attrs["fps"] == pytest.approx(30.0, abs=0.01)  # from the frame times
     for i in range(2):
         ep = ds.episode(i)
         t = ep["timestamp"]

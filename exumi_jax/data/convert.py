@@ -9,8 +9,17 @@ Differences handled here:
   with ``format=umi`` writes the reference order back. The conversion is recorded in attrs.
 - UMI datasets have no ``timestamp``; import synthesises ``i / fps`` per episode and says so.
 - UMI datasets have no tactile images; the imported store then requires only the keys it has.
-- UMI reads ``robot0_demo_start_pose`` / ``robot0_demo_end_pose`` ((N, 6) pos + rotvec of the
-  episode's first / last frame); export writes them, import keeps them.
+- UMI reads ``robot0_demo_start_pose`` / ``robot0_demo_end_pose`` ((N, 6) pos + rotvec, each
+  frame holding its demo's first / last TCP pose; UMI shares them across every episode cut from
+  one demo, exUMI takes them from the unfiltered pose). Import keeps them; export copies them
+  from the source when it has them and computes them from each episode's first / last
+  end-effector pose only when it does not (``demo_poses`` in the export's attrs says which).
+- UMI's and exUMI's readers bring their own JPEG-XL codec class, registered under imagecodecs'
+  id, whose ``__init__`` takes exactly :data:`UMI_JPEGXL_KEYS`; zarr builds it from the config in
+  each ``.zarray``, so export writes that config with those keys only (newer imagecodecs add
+  ``bitspersample`` and ``squeeze``, which that class refuses). Checked against UMI d095ba9
+  (zarr 2.16, numcodecs 0.11, imagecodecs 2023.9.18) and exUMI main 3fba41c / tpp
+  (imagecodecs 2024.12.30), whose codec classes are the same.
 
 Both directions stream one episode at a time (memory bounded by the largest episode).
 """
@@ -29,7 +38,16 @@ from exumi_jax.data.replace import staged_output
 from exumi_jax.data.schema import EPISODE_KEYS, IMAGE_KEYS
 from exumi_jax.data.store import WRITER, create_dataset, open_dataset
 
-__all__ = ["detect_tactile_order", "import_dataset", "export_umi", "ORDERS", "ConvertError"]
+__all__ = [
+    "detect_tactile_order",
+    "import_dataset",
+    "export_umi",
+    "ORDERS",
+    "ConvertError",
+    "UMI_REQUIRED_KEYS",
+    "UMI_JPEGXL_KEYS",
+    "UmiJpegXl",
+]
 
 ORDERS = {
     "exumi": ["grey", "brighter", "darker"],
@@ -37,8 +55,42 @@ ORDERS = {
 }
 
 
+# what UMI's dataset reads (besides meta/episode_ends and the demo poses, which export computes
+# when the source lacks them): its task config's observations and SequenceSampler's actions
+UMI_REQUIRED_KEYS = (
+    "camera0_rgb",
+    "robot0_eef_pos",
+    "robot0_eef_rot_axis_angle",
+    "robot0_gripper_width",
+)
+DEMO_POSE_KEYS = ("robot0_demo_start_pose", "robot0_demo_end_pose")
+# the __init__ arguments of UMI's JpegXl (diffusion_policy/codecs/imagecodecs_numcodecs.py)
+UMI_JPEGXL_KEYS = (
+    "level",
+    "effort",
+    "distance",
+    "lossless",
+    "decodingspeed",
+    "photometric",
+    "planar",
+    "usecontainer",
+    "index",
+    "keeporientation",
+    "numthreads",
+)
+
+
 class ConvertError(ValueError):
     pass
+
+
+class UmiJpegXl(Jpegxl):
+    """imagecodecs' JPEG-XL codec whose stored config holds exactly the keys UMI's codec class
+    takes (:data:`UMI_JPEGXL_KEYS`), with every value written out, so the export opens with
+    whatever imagecodecs version the reader has."""
+
+    def get_config(self) -> dict:
+        return {"id": self.codec_id, **{k: getattr(self, k, None) for k in UMI_JPEGXL_KEYS}}
 
 
 def detect_tactile_order(ds, sample_frames: int = 64) -> str:
@@ -132,11 +184,29 @@ def _copy_episodes(ds, store, order, fps, progress, conversions, missing) -> dic
     return summary
 
 
-def _demo_poses(ep: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+def _demo_poses(ep: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """The demo start / end poses UMI reads, for the keys the episode lacks: each frame holds
+    the episode's first / last end-effector pose (pos + rotvec, float64)."""
     pose = np.concatenate([ep["robot0_eef_pos"], ep["robot0_eef_rot_axis_angle"]], 1).astype(
         np.float64
     )
-    return np.broadcast_to(pose[0], pose.shape).copy(), np.broadcast_to(pose[-1], pose.shape).copy()
+    made = {
+        "robot0_demo_start_pose": np.broadcast_to(pose[0], pose.shape).copy(),
+        "robot0_demo_end_pose": np.broadcast_to(pose[-1], pose.shape).copy(),
+    }
+    return {k: v for k, v in made.items() if k not in ep}
+
+
+def check_umi_exportable(ds) -> None:
+    """ConvertError (one line, naming the missing keys) unless ``ds`` can be a UMI dataset."""
+    missing = [k for k in UMI_REQUIRED_KEYS if k not in ds.keys]
+    if missing:
+        raise ConvertError(
+            f"{ds.path}: cannot be exported as a UMI dataset: it has no {', '.join(missing)} "
+            f"(UMI's dataset reads {', '.join(UMI_REQUIRED_KEYS)})"
+        )
+    if ds.num_episodes == 0:
+        raise ConvertError(f"{ds.path}: no episodes to export")
 
 
 def export_umi(
@@ -149,11 +219,16 @@ def export_umi(
 ) -> dict:
     """Write our dataset ``src`` in UMI's layout at ``out`` (``.zarr.zip`` -> ZipStore).
 
-    Images are JPEG-XL (UMI's ``JpegXl(level=99)`` by default; ``lossless=True`` for an exact
-    copy), one frame per chunk; tactile channels in the reference order; demo start/end poses
-    added. Arrays are allocated at their final size first, so a ZipStore writes each chunk once.
+    Images are JPEG-XL (UMI's ``JpegXl(level=99)`` by default, which re-encodes them lossily;
+    ``lossless=True`` for an exact copy), one frame per chunk, with a codec config UMI's reader
+    accepts (:class:`UmiJpegXl`); low-dim arrays are copied bit-exactly; tactile channels in
+    the reference order; demo start/end poses from the source, else computed. A source that
+    cannot be a UMI dataset is refused before anything is written (:class:`ConvertError`), and
+    the export is written under a temporary name and renamed at the end. Arrays are allocated
+    at their final size first, so a ZipStore writes each chunk once.
     """
     ds = open_dataset(src)
+    check_umi_exportable(ds)
     out = Path(out)
     with staged_output(out, overwrite=overwrite, sources=[src]) as tmp:
         return _write_umi(ds, src, out, tmp, compression_level, lossless, progress)
@@ -165,12 +240,22 @@ def _write_umi(ds, src, out: Path, tmp: Path, compression_level, lossless, progr
         if out.name.endswith(".zip")
         else zarr.storage.DirectoryStore(str(tmp))
     )
+    try:
+        return _fill_umi(ds, src, out, zstore, compression_level, lossless, progress)
+    finally:
+        if hasattr(zstore, "close"):
+            zstore.close()
+
+
+def _fill_umi(ds, src, out: Path, zstore, compression_level, lossless, progress) -> dict:
     root = zarr.group(store=zstore, overwrite=True)
     data, meta = root.create_group("data"), root.create_group("meta")
     n = ds.num_frames
-    codec = Jpegxl(level=100 if lossless else compression_level, lossless=lossless, numthreads=1)
+    codec = UmiJpegXl(level=100 if lossless else compression_level, lossless=lossless, numthreads=1)
     spec = dict(ds.frame_spec())
-    spec["robot0_demo_start_pose"] = spec["robot0_demo_end_pose"] = ((6,), np.dtype(np.float64))
+    from_source = [k for k in DEMO_POSE_KEYS if k in spec]
+    for k in DEMO_POSE_KEYS:
+        spec.setdefault(k, ((6,), np.dtype(np.float64)))
     arrays = {}
     for key, (shape, dtype) in spec.items():
         img = key in IMAGE_KEYS
@@ -183,7 +268,7 @@ def _write_umi(ds, src, out: Path, tmp: Path, compression_level, lossless, progr
     for i in tqdm(range(ds.num_episodes), desc="export umi", unit="episode", disable=not progress):
         s, e = ds.episode_bounds(i)
         ep = ds.episode(i)
-        ep["robot0_demo_start_pose"], ep["robot0_demo_end_pose"] = _demo_poses(ep)
+        ep.update(_demo_poses(ep))
         if "tactile_combined" in ep:
             ep["tactile_combined"] = np.ascontiguousarray(ep["tactile_combined"][..., ::-1])
         for key in spec:
@@ -194,12 +279,21 @@ def _write_umi(ds, src, out: Path, tmp: Path, compression_level, lossless, progr
     for key, parts in lowdim.items():  # one write per low-dim array (one chunk each)
         arrays[key][:] = np.concatenate(parts)
     meta.array("episode_ends", ds.episode_ends.astype(np.int64), compressor=None)
+    demo_poses = {
+        k: "source" if k in from_source else "computed: the episode's first / last eef pose"
+        for k in DEMO_POSE_KEYS
+    }
     root.attrs.update({
         "exported_from": str(src),
         "tactile_channel_order": ORDERS["reference"],
         "fps": ds.attrs.get("fps"),
+        "demo_poses": demo_poses,
         "written_by": WRITER,  # lets a later overwrite=true replace this export
     })  # fmt: skip
-    if hasattr(zstore, "close"):
-        zstore.close()
-    return {"episodes": ds.num_episodes, "frames": n, "keys": sorted(spec), "path": str(out)}
+    return {
+        "episodes": ds.num_episodes,
+        "frames": n,
+        "keys": sorted(spec),
+        "path": str(out),
+        "demo_poses": demo_poses,
+    }

@@ -261,6 +261,8 @@ def process_session(
         demos.append(rep)
     start_sources = _start_sources(demos, latency)
     _note_mixed_starts(start_sources, notes)
+    if "fps" not in store.attrs and store.num_episodes:  # readers (and the UMI export) want it
+        store.set_attrs(fps=_frame_rate(store))
     sources = list(store.attrs.get("sessions", []))
     if str(root) not in sources:
         store.set_attrs(sessions=sources + [str(root)])
@@ -293,6 +295,13 @@ def process_session(
     proc.mkdir(exist_ok=True)
     (proc / "report.json").write_text(json.dumps(report, indent=2))
     return report
+
+
+def _frame_rate(store) -> float:
+    """Frames per second of the first episode: the inverse of its median frame interval."""
+    s, e = store.episode_bounds(0)
+    dt = np.diff(store.array("timestamp")[s:e])
+    return round(float(1.0 / np.median(dt)), 3)
 
 
 def _start_sources(demos: list[DemoReport], latency: dict) -> dict[str, str]:
