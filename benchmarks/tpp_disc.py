@@ -13,10 +13,10 @@ from exumi_jax.sim.disc import DISC_ACTIONS, DISC_RESOLUTION, disc_batch
 from exumi_jax.training.quick_fit import fit_and_evaluate, small_frame_config
 
 
-def main(steps: int, recon_weight: float, seed: int) -> dict:
+def main(steps: int, recon_weight: float, seed: int, point_steps: int | None = None) -> dict:
     t0 = time.perf_counter()
     cfg = small_frame_config(DISC_RESOLUTION, DISC_ACTIONS, recon_weight=recon_weight)
-    row = fit_and_evaluate(cfg, disc_batch, steps, seed)
+    row = fit_and_evaluate(cfg, disc_batch, steps, seed, point_steps=point_steps)
     mse, pers = row["val/mse"], row["val/mse_persistence"]
     shuf = row["val/mse_shuffled_actions"]
     print(
@@ -33,5 +33,8 @@ if __name__ == "__main__":
     parser.add_argument("--steps", type=int, default=300)
     parser.add_argument("--recon-weight", type=float, default=1.0, help="model.recon_weight")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument(
+        "--point-steps", type=int, default=None, help="DDIM steps of the point prediction (1)"
+    )
     args = parser.parse_args()
-    main(args.steps, args.recon_weight, args.seed)
+    main(args.steps, args.recon_weight, args.seed, args.point_steps)

@@ -52,6 +52,8 @@ def test_baselines_equal_a_hand_computation():
     assert ev["val/mse_mean_frame"] == pytest.approx(np.mean((true - mean_frame) ** 2), rel=1e-6)
     per_step = np.mean((pred - true) ** 2, axis=(0, 2, 3, 4))
     np.testing.assert_allclose(ev["val/mse_per_step"], per_step, rtol=1e-6)
+    pers_step = np.mean((pers - true) ** 2, axis=(0, 2, 3, 4))
+    np.testing.assert_allclose(ev["val/mse_persistence_per_step"], pers_step, rtol=1e-6)
     assert panel[0].shape == (3, 4, 5, 7, 3)
 
     # a sampler, when given, is scored on the same chunks

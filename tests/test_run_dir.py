@@ -20,6 +20,7 @@ import jax
 import numpy as np
 import pytest
 from hydra import compose, initialize_config_dir
+from tiny_presets import TINY_MODEL
 
 from exumi_jax.cli import ConfigError, to_dataclass
 from exumi_jax.sim.synthetic import SyntheticConfig, generate_dataset
@@ -33,15 +34,6 @@ from exumi_jax.training.run_dir import (
 )
 
 ROOT = Path(__file__).resolve().parents[1]
-TINY_MODEL = {
-    "name": "tiny",
-    "resolution": 16,
-    "rgb_resolution": 16,
-    "vae": {"base_channels": 4, "channel_mult": [1, 2, 2], "latent_channels": 3},
-    "fusion": {"width": 24, "depth": 1, "decoder_depth": 1, "heads": 2},
-    "diffusion": {"width": 32, "depth": 2, "sample_steps": 2},
-    "rgb_width": 4,
-}
 CACHE_OPTIONS = {
     "jax_compilation_cache_dir": None,
     "jax_persistent_cache_min_compile_time_secs": 0.0,

@@ -15,6 +15,7 @@ import optax
 import orbax.checkpoint as ocp
 import pytest
 from flax import nnx
+from tiny_presets import TINY_MODEL
 
 from exumi_jax.cli import to_dataclass
 from exumi_jax.data.pipeline import chunk_dataset
@@ -28,15 +29,6 @@ from exumi_jax.training.pretrain import run
 from exumi_jax.training.step import ModelBinder
 
 ROOT = Path(__file__).resolve().parents[1]
-TINY_MODEL = {
-    "name": "tiny",
-    "resolution": 16,
-    "rgb_resolution": 16,
-    "vae": {"base_channels": 4, "channel_mult": [1, 2, 2], "latent_channels": 3},
-    "fusion": {"width": 24, "depth": 1, "decoder_depth": 1, "heads": 2},
-    "diffusion": {"width": 32, "depth": 2, "sample_steps": 2},
-    "rgb_width": 4,
-}
 
 
 @pytest.fixture(scope="module")

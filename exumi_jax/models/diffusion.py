@@ -137,7 +137,9 @@ def ddim_sample(
     or "v"); returns ``x_0`` of ``shape``. DDIM is an ODE that maps the noise to a sample;
     ``temperature=0`` starts it at the noise's mean, which it maps to the centre of the
     conditional distribution (exactly its mean when that is Gaussian): a point prediction,
-    without the spread of a random sample.
+    without the spread of a random sample. ``steps=1`` returns the model's clean estimate at
+    the highest noise level, where ``x_T`` carries no information: for an MSE-trained v model
+    (``x0 = -v`` there) its estimate of the conditional mean ``E[x0 | condition]``.
     """
     ts = jnp.linspace(schedule.steps - 1, 0, steps).round().astype(jnp.int32)
     t_next = jnp.concatenate([ts[1:], jnp.array([-1], jnp.int32)])

@@ -351,7 +351,9 @@ class TPP(nnx.Module):
         temperature: float = 1.0,
     ) -> jax.Array:
         """Future tactile frames ``(B, 4, H, W, 3)`` in [0, 1] by DDIM in ``steps`` steps: a
-        sample, or with ``temperature=0`` the point prediction (see ``ddim_sample``)."""
+        sample, or with ``temperature=0`` the point prediction (see ``ddim_sample``); with a v
+        head, ``steps=1, temperature=0`` is its clean estimate at the highest noise level from a
+        zero input: its estimate of the conditional mean ``E[x0 | condition]``."""
         hist = batch["tactile_history"]
         mean, _ = self._encode_frames(hist)
         cond = self._condition(self.to_tokens(mean), batch)

@@ -117,7 +117,11 @@ class TrainerConfig(OptimConfig):
     num_workers: int = 0
     num_devices: int = 0  # 0 = all local devices
     eval_batches: int = 0  # 0 = the whole fixed validation set
-    eval_sample_steps: int = 10
+    # DDIM steps of the point prediction that val/mse scores; 1 = the v head's estimate of the
+    # conditional mean (see training/evaluation.py); an eps head needs more (it cannot
+    # estimate x0 at the highest noise level)
+    eval_point_steps: int = 1
+    eval_sample_steps: int = 10  # DDIM steps of the one random sample (val/mse_sample)
     keep_checkpoints: int = 3
 
     def optim(self) -> OptimConfig:
@@ -143,6 +147,7 @@ class TrainerConfig(OptimConfig):
             ("num_workers", 0),
             ("num_devices", 0),
             ("eval_batches", 0),
+            ("eval_point_steps", 1),
             ("eval_sample_steps", 1),
             ("keep_checkpoints", 1),
         ):
@@ -192,6 +197,12 @@ class PretrainConfig:
             )
         if not 0.0 <= pl.share_threshold <= 1.0:
             p.append(f"pipeline.share_threshold must be in [0, 1], got {pl.share_threshold}")
+        if self.model.diffusion.prediction == "eps" and self.trainer.eval_point_steps == 1:
+            p.append(
+                "trainer.eval_point_steps=1 takes the head's x0 estimate at the highest noise "
+                "level, which an eps head (model.diffusion.prediction=eps) cannot give: set "
+                "trainer.eval_point_steps to 10 or use prediction v"
+            )
         if self.model.vae_warmup_steps > 0 and not self.trainer.train_vae:
             p.append(
                 f"model.vae_warmup_steps={self.model.vae_warmup_steps} trains only the VAE, "

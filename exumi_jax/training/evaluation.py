@@ -2,8 +2,12 @@
 
 Every eval reports, over the validation chunks (images in [0, 1], pixel MSE):
 
-- ``val/mse``: the model's point prediction of the 4 future frames (DDIM from the noise's mean,
-  ``temperature=0``: the centre of its predicted distribution, what a point metric should score);
+- ``val/mse``: the model's point prediction of the 4 future frames: DDIM from the noise's mean
+  (``temperature=0``) in ``trainer.eval_point_steps`` steps. One step (the default) is the v
+  head's clean estimate at the highest noise level, where the noisy input carries nothing and
+  an MSE-trained head outputs its estimate of ``E[x0 | condition]``: the conditional mean, the
+  point a squared error should score. More steps move away from it (measured in issue #13:
+  0.791x persistence at 1 or 2 steps, 0.829x at 4 and 10, on the same trained model);
 - ``val/mse_shuffled_actions``: the same with each chunk's actions taken from another chunk of
   the batch: how much the model uses the actions;
 - ``val/mse_sample``: one random DDIM sample per chunk (``temperature=1``). A perfect sampler
@@ -13,7 +17,8 @@ Every eval reports, over the validation chunks (images in [0, 1], pixel MSE):
   do-nothing baseline a model must beat;
 - ``val/mse_mean_frame``: the per-pixel mean of all evaluated future frames (the best constant
   image for these chunks);
-- ``val/mse_per_step``: ``val/mse`` for t+1 .. t+4 (a list);
+- ``val/mse_per_step``: ``val/mse`` for t+1 .. t+4 (a list), and
+  ``val/mse_persistence_per_step`` the same for persistence;
 - ``val/chunks``: how many chunks were evaluated.
 
 A host batch may carry ``valid`` ``(B,)`` bool (the val loader pads its last batch with it
@@ -71,8 +76,8 @@ class ErrorAccumulator:
         for name, se in self.se.items():
             per_step = se / (self.n * per_pixel)
             out[f"{prefix}{name}"] = float(per_step.mean())
-            if name == "mse":
-                out[f"{prefix}mse_per_step"] = [float(x) for x in per_step]
+            if name in ("mse", "mse_persistence"):
+                out[f"{prefix}{name}_per_step"] = [float(x) for x in per_step]
         mean = self._sum / self._frames
         out[f"{prefix}mse_mean_frame"] = float(np.mean(self._sum_sq / self._frames - mean**2))
         out[f"{prefix}chunks"] = float(self.n)

@@ -181,7 +181,7 @@ def _train(
     bind = ModelBinder(graphdef, template, rest)
     dtype = jnp.bfloat16 if tr.compute_dtype == "bfloat16" else jnp.float32
     train_step = make_train_step(bind, tx, tr.ema_decay, dtype)
-    predict = make_predict(bind, tr.eval_sample_steps, temperature=0.0)  # the point prediction
+    predict = make_predict(bind, tr.eval_point_steps, temperature=0.0)  # the point prediction
     sample = make_predict(bind, tr.eval_sample_steps)  # one random sample per chunk
 
     # ---------------------------------------------------------------- resume

@@ -54,11 +54,14 @@ def fit_and_evaluate(
     val_batches: int = 4,
     val_seed: int = 123,
     sample: bool = True,
+    point_steps: int | None = None,
 ) -> dict[str, Any]:
     """Train for ``steps`` steps on fresh draws (seeded by ``seed``) and evaluate the EMA
     parameters on ``val_batches`` x 32 draws seeded by ``val_seed`` (the same ones for every
     training seed): the ``val/...`` row of :func:`evaluate_predictions`, plus ``train/loss``
-    of the last step. ``sample=False`` skips ``val/mse_sample`` (one compilation less)."""
+    of the last step. ``sample=False`` skips ``val/mse_sample`` (one compilation less).
+    ``point_steps``: DDIM steps of the point prediction (None: 1 for a v head, its estimate of
+    the conditional mean, as ``trainer.eval_point_steps``; the sampling steps for eps)."""
     model = TPP(cfg, rngs=nnx.Rngs(seed))
     _, template, _ = nnx.split(model, nnx.Param, ...)
     tx = make_optimizer(
@@ -77,8 +80,10 @@ def fit_and_evaluate(
     val = [draw(val_rng, 32) for _ in range(val_batches)]
     pairs = ((v, {k: jnp.asarray(x) for k, x in v.items()}) for v in val)
     sample_steps = cfg.diffusion.sample_steps
+    if point_steps is None:
+        point_steps = 1 if cfg.diffusion.prediction == "v" else sample_steps
     row, _ = evaluate_predictions(
-        make_predict(bind, sample_steps, 0.0),
+        make_predict(bind, point_steps, 0.0),
         state["ema"],
         pairs,
         jax.random.key(1),

@@ -108,7 +108,8 @@ def make_predict(
     bind: ModelBinder, steps: int, temperature: float = 1.0
 ) -> Callable[[Any, dict, jax.Array], jax.Array]:
     """``(params, batch, key) -> future frames (B, 4, H, W, 3)`` with DDIM in ``steps`` steps
-    from noise of ``temperature`` (0: the point prediction)."""
+    from noise of ``temperature`` (0: the point prediction; in 1 step, the v head's estimate of
+    the conditional mean, see ``training/evaluation.py``)."""
 
     def predict(params, batch, key):
         return bind(params).predict(batch, key, steps, temperature)

@@ -1,0 +1,20 @@
+# python -m experiments.sweep out=DIR [seeds=[0,1,2]] [ablations=[full,no_action]] [key=value ...]
+# Schema: exumi_jax/training/sweep.py::SweepConfig (unknown keys are errors). Every run gets the
+# same data, model, trainer and pipeline settings (the groups and keys of experiments.pretrain),
+# its ablation preset (configs/ablation/) and trainer.seed; runs go to DIR/runs/<ablation>_seed<N>.
+# Finished runs are not rerun, interrupted ones resume. Writes DIR/results.csv, DIR/table.md
+# and DIR/table.png.
+defaults:
+  - sweep_schema
+  - data: synthetic
+  - model: tiny
+  - trainer: default
+  - override hydra/job_logging: stdout
+  - _self_
+
+hydra:
+  run:
+    dir: .
+  output_subdir: null
+  job:
+    chdir: false

@@ -1,0 +1,54 @@
+"""The pretraining ablation sweep and its paper-style table.
+
+    python -m experiments.sweep out=sweeps/tiny                       # 5 ablations, seed 0
+    python -m experiments.sweep out=D model=tiny trainer.max_steps=300 seeds=[0,1,2]
+    python -m experiments.sweep out=D ablations=[full,no_action] data.path=data/cups.zarr
+
+Re-running the same command skips finished runs and resumes interrupted ones.
+"""
+
+from __future__ import annotations
+
+from exumi_jax.host_malloc import reexec_with_malloc_tunables
+
+if __name__ == "__main__":  # first: glibc reads GLIBC_TUNABLES only at process start
+    reexec_with_malloc_tunables()
+
+# ruff: noqa: E402  (the heavy imports come after the re-exec)
+
+import time
+
+import jax
+
+from exumi_jax.cli import hydra_entry_point
+from exumi_jax.data.stats import cache_root
+from exumi_jax.training.sweep import SweepConfig, run_sweep
+from exumi_jax.training.sweep_table import write_results
+
+
+def _persistent_compile_cache() -> None:
+    """Keep compiled programs on disk: every seed of an ablation (and a resumed run) compiles
+    the same programs, which on 2 cores costs about 30 s a run. A cache the user configured
+    (``JAX_COMPILATION_CACHE_DIR``) wins; this one is ``$EXUMI_CACHE/xla``."""
+    if not jax.config.jax_compilation_cache_dir:
+        jax.config.update("jax_compilation_cache_dir", str(cache_root() / "xla"))
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+
+
+def sweep(cfg: SweepConfig) -> dict:
+    t0 = time.perf_counter()
+    _persistent_compile_cache()
+    rows = run_sweep(cfg)
+    paths = write_results(rows, cfg.out)
+    print(paths["table"].read_text())
+    print(
+        f"{len(rows)} runs, {time.perf_counter() - t0:.0f} s this invocation; "
+        f"{', '.join(str(p) for p in paths.values())}"
+    )
+    return {"rows": rows, **paths}
+
+
+main = hydra_entry_point("sweep", SweepConfig, sweep)
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,127 @@
+"""A sweep's results as files: ``results.csv`` (one row per run), ``table.md`` (the paper's
+table "tpp-mse": Tactile History / Action Input / RGB Image and MSE, mean +- std over seeds,
+best in bold, the no-learning baselines below) and ``table.png`` (a bar chart with the seeds'
+spread and the persistence line)."""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+__all__ = ["write_results", "summarize", "table_markdown"]
+
+CHECK, CROSS = "✓", "✗"
+
+
+def summarize(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Per ablation (in the rows' order): the switches, mean / std of ``val_mse`` and of the
+    shuffled-action MSE over seeds, the mean per-step curve, and the ratio to persistence."""
+    out = []
+    for name in dict.fromkeys(r["ablation"] for r in rows):
+        runs = [r for r in rows if r["ablation"] == name]
+        mse = np.array([r["val_mse"] for r in runs])
+        shuf = np.array([r["val_mse_shuffled_actions"] for r in runs])
+        pers = float(np.mean([r["val_mse_persistence"] for r in runs]))
+        steps = sorted(k for k in runs[0] if k.startswith("val_mse_t"))
+        out.append({
+            "ablation": name,
+            "use_history": runs[0]["use_history"],
+            "use_action": runs[0]["use_action"],
+            "use_rgb": runs[0]["use_rgb"],
+            "seeds": [r["seed"] for r in runs],
+            "mse": float(mse.mean()),
+            "std": float(mse.std(ddof=1)) if len(mse) > 1 else 0.0,
+            "shuffled": float(shuf.mean()),
+            "x_persistence": float(mse.mean() / pers),
+            "per_step": [float(np.mean([r[k] for r in runs])) for k in steps],
+            "beats_persistence": bool(mse.mean() < pers),
+            "wall_s": float(sum(r["wall_s"] for r in runs)),
+        })  # fmt: skip
+    return out
+
+
+def _mark(flag: bool) -> str:
+    return CHECK if flag else CROSS
+
+
+def table_markdown(rows: list[dict[str, Any]]) -> str:
+    """The paper-style table (markdown) of a sweep's rows."""
+    summary = summarize(rows)
+    best = min(s["mse"] for s in summary)
+    pers = float(np.mean([r["val_mse_persistence"] for r in rows]))
+    mean_frame = float(np.mean([r["val_mse_mean_frame"] for r in rows]))
+    n_seeds = sorted({len(s["seeds"]) for s in summary})
+    lines = [
+        "| Tactile History | Action Input | RGB Image | MSE | x persistence "
+        "| shuffled actions | t+1 .. t+4 |",
+        "|:-:|:-:|:-:|---|---|---|---|",
+    ]
+    for s in summary:
+        mse = f"{s['mse']:.5f} +- {s['std']:.5f}" if len(s["seeds"]) > 1 else f"{s['mse']:.5f}"
+        if s["mse"] == best:
+            mse = f"**{mse}**"
+        ratio = f"{s['x_persistence']:.3f}"
+        if not s["beats_persistence"]:
+            ratio += " (does not beat persistence)"
+        shuffled = f"{s['shuffled']:.5f}" if s["use_action"] else "-"
+        curve = " ".join(f"{v:.4f}" for v in s["per_step"])
+        lines.append(
+            f"| {_mark(s['use_history'])} | {_mark(s['use_action'])} | {_mark(s['use_rgb'])} "
+            f"| {mse} | {ratio} | {shuffled} | {curve} |"
+        )
+    first = rows[0]
+    pers_curve = " ".join(
+        f"{np.mean([r[k] for r in rows]):.4f}" for k in sorted(first) if k.startswith("pers_t")
+    )
+    lines += [
+        f"| *persistence* (current frame repeated) | | | {pers:.5f} | 1.000 | - | {pers_curve} |",
+        f"| *mean frame* | | | {mean_frame:.5f} | {mean_frame / pers:.3f} | - | |",
+        "",
+        f"Pixel MSE of the point prediction on the same {first['val_chunks']} fixed validation "
+        f"chunks for every row, {first['steps']} steps; mean +- std over "
+        f"{' / '.join(map(str, n_seeds))} seed(s) (sample std). Rows in the order of the "
+        "paper's table; best MSE in bold.",
+    ]
+    return "\n".join(lines) + "\n"
+
+
+def _bar_chart(rows: list[dict[str, Any]], path: Path) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    summary = summarize(rows)
+    pers = float(np.mean([r["val_mse_persistence"] for r in rows]))
+    fig, ax = plt.subplots(figsize=(1.3 * len(summary) + 2, 3.2))
+    x = np.arange(len(summary))
+    ax.bar(x, [s["mse"] for s in summary], yerr=[s["std"] for s in summary], capsize=4)
+    for i, s in enumerate(summary):  # every seed, so the spread is visible
+        runs = [r["val_mse"] for r in rows if r["ablation"] == s["ablation"]]
+        ax.plot([i] * len(runs), runs, "k.", ms=4)
+    ax.axhline(pers, color="tab:red", ls="--", label="persistence")
+    ax.set_xticks(x, [s["ablation"] for s in summary], rotation=20)
+    ax.set_ylabel("val pixel MSE")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
+def write_results(rows: list[dict[str, Any]], out: str | Path) -> dict[str, Path]:
+    """``out/results.csv``, ``out/table.md`` and ``out/table.png``; returns their paths."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    csv_path = out / "results.csv"
+    columns = list(dict.fromkeys(k for r in rows for k in r))
+    with csv_path.open("w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=columns)
+        writer.writeheader()
+        writer.writerows(rows)
+    md = out / "table.md"
+    md.write_text(table_markdown(rows))
+    return {"csv": csv_path, "table": md, "plot": _bar_chart(rows, out / "table.png")}

@@ -1,0 +1,140 @@
+"""The ablation sweep: one run per (ablation, seed) through the real training loop, finished
+runs skipped, interrupted ones resumed, and the paper-style table."""
+
+import csv
+
+import pytest
+from tiny_presets import TINY_MODEL
+
+from exumi_jax.cli import ConfigError, to_dataclass
+from exumi_jax.sim.synthetic import SyntheticConfig, generate_dataset
+from exumi_jax.training.pretrain import run
+from exumi_jax.training.sweep import SweepConfig, last_eval, run_sweep
+from exumi_jax.training.sweep_table import summarize, table_markdown, write_results
+
+
+def sweep_cfg(out, data, **kw) -> SweepConfig:
+    trainer = {
+        "max_steps": 2,
+        "batch_size": 4,
+        "eval_every": 2,
+        "checkpoint_every": 1,
+        "warmup_steps": 1,
+        "eval_batches": 1,
+        "eval_sample_steps": 2,
+        "log_every": 1,
+    }
+    return to_dataclass(
+        {
+            "out": str(out),
+            "data": {"path": str(data)},
+            "model": TINY_MODEL,
+            "trainer": trainer,
+            "progress": False,
+            **kw,
+        },
+        SweepConfig,
+    )
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    out = tmp_path_factory.mktemp("sweep_data") / "tiny.zarr"
+    generate_dataset(
+        out, SyntheticConfig(episodes=5, seed=1, resolution=16, episode_seconds=3.0), progress=False
+    )
+    return out
+
+
+def test_sweep_trains_each_run_once_and_writes_the_table(tmp_path, data):
+    calls = []
+
+    def counting_run(cfg, progress=True):
+        calls.append((cfg.ablation.name, cfg.trainer.seed))
+        return run(cfg, progress=progress)
+
+    cfg = sweep_cfg(tmp_path / "sw", data, ablations=["full", "no_action"], seeds=[3])
+    rows = run_sweep(cfg, train=counting_run)
+    assert calls == [("full", 3), ("no_action", 3)]
+    assert [(r["ablation"], r["seed"], r["steps"]) for r in rows] == [
+        ("full", 3, 2),
+        ("no_action", 3, 2),
+    ]
+    for r in rows:  # from the run's own metrics.jsonl
+        ev = last_eval(r["run_dir"])
+        assert r["val_mse"] == ev["val/mse"] and r["wall_s"] > 0
+    assert rows[0]["val_mse_persistence"] == rows[1]["val_mse_persistence"]
+    paths = write_results(rows, cfg.out)
+    with paths["csv"].open() as f:
+        got = list(csv.DictReader(f))
+    assert {"ablation", "seed", "val_mse", "val_mse_shuffled_actions", "steps", "wall_s",
+            "run_dir"} <= set(got[0])  # fmt: skip
+    assert [g["ablation"] for g in got] == ["full", "no_action"]
+    table = paths["table"].read_text()
+    assert table.count("\n| ✓ |") == 2 and "*persistence*" in table and "*mean frame*" in table
+    assert paths["plot"].stat().st_size > 0
+    # a rerun trains nothing and gives the same rows
+    calls.clear()
+    assert run_sweep(cfg, train=counting_run) == rows and calls == []
+
+
+def _fake_train(fail_on=None):
+    """A stand-in for ``run`` that writes one eval row at max_steps (or is interrupted)."""
+    import json
+    from pathlib import Path
+
+    seen = []
+
+    def train(cfg, progress=True):
+        seen.append(cfg.ablation.name)
+        if cfg.ablation.name == fail_on:
+            raise KeyboardInterrupt
+        d = Path(cfg.run_dir)
+        d.mkdir(parents=True, exist_ok=True)
+        mse = {"full": 0.5, "no_action": 0.7, "no_history": 1.2}[cfg.ablation.name]
+        mse += 0.01 * cfg.trainer.seed
+        row = {"step": cfg.trainer.max_steps, "val/mse": mse, "val/mse_shuffled_actions": 0.9,
+               "val/mse_persistence": 1.0, "val/mse_mean_frame": 2.0, "val/chunks": 8,
+               "val/mse_per_step": [0.1, 0.2, 0.3, 0.4],
+               "val/mse_persistence_per_step": [0.2, 0.3, 0.4, 0.5]}  # fmt: skip
+        (d / "metrics.jsonl").write_text(json.dumps(row) + "\n")
+
+    return train, seen
+
+
+def test_an_interrupted_sweep_resumes_where_it_stopped(tmp_path, data):
+    cfg = sweep_cfg(tmp_path / "sw", data, ablations=["full", "no_action"], seeds=[0, 1])
+    train, seen = _fake_train(fail_on="no_action")
+    with pytest.raises(KeyboardInterrupt):
+        run_sweep(cfg, train=train)
+    assert seen == ["full", "full", "no_action"]
+    train, seen = _fake_train()
+    rows = run_sweep(cfg, train=train)
+    assert seen == ["no_action", "no_action"]  # the finished runs are not rerun
+    assert [(r["ablation"], r["seed"]) for r in rows] == [
+        ("full", 0), ("full", 1), ("no_action", 0), ("no_action", 1)
+    ]  # fmt: skip
+
+
+def test_table_marks_best_spread_and_rows_that_do_not_beat_persistence(tmp_path, data):
+    cfg = sweep_cfg(tmp_path / "sw", data, ablations=["full", "no_history"], seeds=[0, 1])
+    train, _ = _fake_train()
+    rows = run_sweep(cfg, train=train)
+    s = {x["ablation"]: x for x in summarize(rows)}
+    assert s["full"]["mse"] == pytest.approx(0.505) and s["full"]["std"] == pytest.approx(
+        0.00707107, rel=1e-5
+    )
+    table = table_markdown(rows)
+    lines = table.splitlines()
+    full = next(ln for ln in lines if ln.startswith("| ✓ | ✓ | ✓ |"))
+    nohist = next(ln for ln in lines if ln.startswith("| ✗ |"))
+    assert "**0.50500 +- 0.00707**" in full and "does not beat persistence" not in full
+    assert "does not beat persistence" in nohist and "**" not in nohist
+    assert "0.2000 0.3000 0.4000 0.5000" in table  # persistence's own per-step curve
+
+
+def test_bad_sweep_configs_are_refused(tmp_path, data):
+    with pytest.raises(ConfigError, match="unknown ablation 'no_touch'"):
+        sweep_cfg(tmp_path, data, ablations=["full", "no_touch"])
+    with pytest.raises(ConfigError, match="seeds must be distinct"):
+        sweep_cfg(tmp_path, data, seeds=[1, 1])
