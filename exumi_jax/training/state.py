@@ -66,14 +66,16 @@ class OptimConfig:
 RUNNING = "running"  # the top-level module of statistics set by the train step, not by Adam
 
 
-def param_labels(params: Any, train_vae: bool = True) -> Any:
+def param_labels(params: Any, train_vae: bool = True, frozen_modules: tuple[str, ...] = ()) -> Any:
     """``"train"`` or ``"frozen"`` per parameter (same tree as params): the running statistics
-    are always frozen (``set_running_stats`` writes them), the VAE when ``train_vae`` is off."""
+    are always frozen (``set_running_stats`` writes them), the VAE when ``train_vae`` is off,
+    and the top-level modules named in ``frozen_modules`` (a model's own, e.g. BYOL's target,
+    which its train step sets)."""
 
     def label(path, _):
         first = path[0]
         name = getattr(first, "key", getattr(first, "name", str(first)))
-        frozen = name == RUNNING or (name == "vae" and not train_vae)
+        frozen = name in (RUNNING, *frozen_modules) or (name == "vae" and not train_vae)
         return "frozen" if frozen else "train"
 
     return jax.tree_util.tree_map_with_path(label, params)
@@ -90,9 +92,12 @@ def lr_schedule(cfg: OptimConfig) -> optax.Schedule:
     )
 
 
-def make_optimizer(cfg: OptimConfig, params: Any) -> optax.GradientTransformation:
-    """Clipped AdamW on the trainable parameters; frozen ones get exactly zero updates (a frozen
-    VAE's weights stay bit-identical, and the clip sees only trainable gradients)."""
+def make_optimizer(
+    cfg: OptimConfig, params: Any, frozen_modules: tuple[str, ...] = ()
+) -> optax.GradientTransformation:
+    """Clipped AdamW on the trainable parameters; frozen ones (see :func:`param_labels`) get
+    exactly zero updates (a frozen VAE's weights stay bit-identical, and the clip sees only
+    trainable gradients)."""
     adamw = optax.chain(
         optax.clip_by_global_norm(cfg.grad_clip),
         optax.adamw(
@@ -102,7 +107,8 @@ def make_optimizer(cfg: OptimConfig, params: Any) -> optax.GradientTransformatio
         ),
     )
     return optax.multi_transform(
-        {"train": adamw, "frozen": optax.set_to_zero()}, param_labels(params, cfg.train_vae)
+        {"train": adamw, "frozen": optax.set_to_zero()},
+        param_labels(params, cfg.train_vae, frozen_modules),
     )
 
 

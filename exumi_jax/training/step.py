@@ -75,9 +75,14 @@ def _cast(batch: dict[str, jax.Array], dtype) -> dict[str, jax.Array]:
 
 
 def make_train_step(
-    bind: ModelBinder, tx: optax.GradientTransformation, ema_decay: float, compute_dtype=jnp.float32
+    bind: ModelBinder,
+    tx: optax.GradientTransformation,
+    ema_decay: float,
+    compute_dtype=jnp.float32,
+    post_update: Callable[[dict], dict] | None = None,
 ) -> Callable[[dict, dict], tuple[dict, dict]]:
-    """``(state, batch) -> (state, metrics)`` under ``jax.jit`` with the state donated."""
+    """``(state, batch) -> (state, metrics)`` under ``jax.jit`` with the state donated.
+    ``post_update(params) -> params`` runs after the optimizer's update (BYOL's target EMA)."""
 
     def loss_fn(params, batch, key, step):
         model = bind(params)
@@ -91,6 +96,8 @@ def make_train_step(
         updates, opt_state = tx.update(grads, state["opt_state"], state["params"])
         params = optax.apply_updates(state["params"], updates)
         params, metrics = set_running_stats(params, metrics)
+        if post_update is not None:
+            params = post_update(params)
         metrics = dict(metrics, grad_norm=optax.global_norm(grads))
         new = {
             "step": state["step"] + 1,

@@ -1,0 +1,111 @@
+"""BYOL on tactile frames: shapes, tactile-safe augmentations, a falling loss through the shared
+train step, and a target network that is an EMA of the online one (never trained by Adam)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax import nnx
+
+from exumi_jax.models.byol import BYOL, BYOLConfig, augment, target_update
+from exumi_jax.training.state import OptimConfig, init_state, make_optimizer
+from exumi_jax.training.step import ModelBinder, make_train_step
+
+CFG = BYOLConfig(channels=[4, 8], feature_dim=12, hidden_dim=16, projection_dim=10)
+
+
+def _frames(rng, b=3, t=4, h=13, w=11):
+    """Dark frames with one bright disc each (a 'contact') at a random place."""
+    yy, xx = np.mgrid[:h, :w]
+    out = np.zeros((b, t, h, w, 3), np.float32)
+    for i in range(b):
+        for j in range(t):
+            cy, cx = rng.uniform(3, h - 3), rng.uniform(3, w - 3)
+            out[i, j, ..., 2] = np.exp(-((yy - cy) ** 2 + (xx - cx) ** 2) / 4.0)
+            out[i, j, ..., 0] = 0.4
+    return out
+
+
+def test_encode_tactile_shapes_and_ignores_actions():
+    model = BYOL(CFG, rngs=nnx.Rngs(0))
+    hist = jnp.asarray(_frames(np.random.default_rng(0)))
+    z = model.encode_tactile(hist)
+    assert z.shape == (3, 12) and np.isfinite(np.asarray(z)).all()
+    np.testing.assert_array_equal(z, model.encode_tactile(hist, actions=jnp.ones((3, 22, 10))))
+    # the mean over the frames: a history of one frame repeated gives that frame's feature
+    one = jnp.repeat(hist[:, :1], 4, axis=1)
+    single = model.online.encoder(hist[:, 0])
+    np.testing.assert_allclose(model.encode_tactile(one), single, rtol=1e-5, atol=1e-6)
+
+
+def test_augmentations_keep_the_contact_in_place():
+    x = jnp.asarray(_frames(np.random.default_rng(1), b=6, t=1)[:, 0])
+    y = augment(x, jax.random.key(0), CFG)
+    assert y.shape == x.shape and float(y.min()) >= 0.0 and float(y.max()) <= 1.0
+    assert not np.allclose(y, x)  # it does change the frame
+    np.testing.assert_array_equal(y, augment(x, jax.random.key(0), CFG))  # seeded
+    # the contact's centre of mass (darker channel) stays where it was: nothing is translated
+    h, w = x.shape[1:3]
+    yy, xx = np.mgrid[:h, :w]
+    for a, b in zip(np.asarray(x[..., 2]), np.asarray(y[..., 2]), strict=True):
+        ca = np.array([(a * yy).sum(), (a * xx).sum()]) / a.sum()
+        cb = np.array([(b * yy).sum(), (b * xx).sum()]) / b.sum()
+        assert np.abs(ca - cb).max() < 0.5
+
+
+def _train(steps, decay=CFG.target_decay, seed=0):
+    model = BYOL(CFG, rngs=nnx.Rngs(seed))
+    graphdef, template, rest = nnx.split(model, nnx.Param, ...)
+    params0 = nnx.to_pure_dict(template)
+    tx = make_optimizer(
+        OptimConfig(lr=3e-3, warmup_steps=2, max_steps=steps), params0, model.frozen_modules
+    )
+    graphdef, rest, state = init_state(model, tx, seed)
+    step = make_train_step(
+        ModelBinder(graphdef, template, rest),
+        tx,
+        0.9,
+        post_update=lambda p: target_update(p, decay),
+    )
+    batch = {"tactile_history": jnp.asarray(_frames(np.random.default_rng(seed), b=8))}
+    losses, states = [], []
+    for _ in range(steps):
+        states.append(jax.tree.map(np.asarray, state["params"]))
+        state, metrics = step(state, batch)
+        losses.append(float(metrics["loss"]))
+    return losses, states, jax.tree.map(np.asarray, state["params"])
+
+
+def test_loss_falls_and_the_target_is_an_ema_of_the_online_branch():
+    losses, states, final = _train(40)
+    assert np.mean(losses[-5:]) < 0.7 * np.mean(losses[:5]), losses
+    # one step: the online branch moved by Adam, the target exactly by the EMA of the new online
+    before, after = states[-1], final
+    want = jax.tree.map(
+        lambda t, o: CFG.target_decay * t + (1 - CFG.target_decay) * o,
+        before["target"],
+        after["online"],
+    )
+    for got, exp in zip(jax.tree.leaves(after["target"]), jax.tree.leaves(want), strict=True):
+        np.testing.assert_allclose(got, exp, rtol=1e-6, atol=1e-7)
+    moved = [np.abs(a - b).max() for a, b in zip(jax.tree.leaves(after["online"]),
+             jax.tree.leaves(before["online"]), strict=True)]  # fmt: skip
+    assert max(moved) > 0
+    # the optimizer alone never moves the target: with decay 1 - 0 it stays at its init
+    _, first, last = _train(3, decay=1.0)
+    for a, b in zip(jax.tree.leaves(first[0]["target"]), jax.tree.leaves(last["target"]),
+                    strict=True):  # fmt: skip
+        np.testing.assert_array_equal(a, b)
+
+
+def test_the_target_starts_as_a_copy_of_the_online_branch():
+    model = BYOL(CFG, rngs=nnx.Rngs(3))
+    on = nnx.to_pure_dict(nnx.state(model.online, nnx.Param))
+    tg = nnx.to_pure_dict(nnx.state(model.target, nnx.Param))
+    for a, b in zip(jax.tree.leaves(on), jax.tree.leaves(tg), strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_bad_config_is_refused():
+    with pytest.raises(ValueError, match="target_decay"):
+        BYOLConfig(target_decay=1.0)
