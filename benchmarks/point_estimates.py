@@ -21,6 +21,7 @@ from exumi_jax.data.pipeline import ChunkSource
 from exumi_jax.sim.default_dataset import resolve_dataset
 from exumi_jax.training import load_run
 from exumi_jax.training.evaluation import persistence
+from exumi_jax.training.step import ModelBinder, make_predict
 
 
 def main(run_dir: str, samples: int = 8, sample_steps: int = 4) -> dict[str, float]:
@@ -29,13 +30,10 @@ def main(run_dir: str, samples: int = 8, sample_steps: int = 4) -> dict[str, flo
         cfg.pipeline, resolution=cfg.model.resolution, rgb_resolution=cfg.model.rgb_resolution
     )
     source = ChunkSource(resolve_dataset(cfg.data, progress=False), pipe, cfg.trainer.seed)
-    graphdef, state = nnx.split(model)
-    predict = jax.jit(
-        lambda state, batch, key, steps, temp: nnx.merge(graphdef, state).predict(
-            batch, key, steps, temp
-        ),
-        static_argnums=(3,),
-    )
+    graphdef, template, rest = nnx.split(model, nnx.Param, ...)
+    bind, params = ModelBinder(graphdef, template, rest), nnx.to_pure_dict(template)
+    point = {steps: make_predict(bind, steps, temperature=0.0) for steps in (1, 2, 4, 10)}
+    sample = make_predict(bind, sample_steps)
     key = jax.random.key(0)
     sums: dict[str, float] = {}
     n, t0 = 0, time.perf_counter()
@@ -48,11 +46,10 @@ def main(run_dir: str, samples: int = 8, sample_steps: int = 4) -> dict[str, flo
             return float(np.square(np.asarray(pred) - true)[keep].mean(axis=(1, 2, 3, 4)).sum())
 
         errors = {"persistence": se(persistence(np.asarray(host["tactile_history"])))}
-        for steps in (1, 2, 4, 10):
-            errors[f"point, {steps} DDIM steps"] = se(predict(state, batch, key, steps, 0.0))
+        for steps in point:
+            errors[f"point, {steps} DDIM steps"] = se(point[steps](params, batch, key))
         draws = [
-            np.asarray(predict(state, batch, jax.random.fold_in(key, j), sample_steps, 1.0))
-            for j in range(samples)
+            np.asarray(sample(params, batch, jax.random.fold_in(key, j))) for j in range(samples)
         ]
         errors["one sample"] = se(draws[0])
         for k in (2, 4, 8):

@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 import zarr
+from helpers import read_only, tree_digest
 from scipy.spatial.transform import Rotation
 
 from exumi_jax.data.chunks import ChunkConfig, ChunkIndex, NoActiveChunksError, split_episodes
@@ -363,36 +364,20 @@ def test_cache_follows_the_data(tmp_path):
 
 
 def test_training_reads_a_read_only_dataset_and_leaves_it_byte_identical(tmp_path):
-    import hashlib
-    import os
-    import stat
-
     path = tmp_path / "ro.zarr"
     generate_dataset(
         path,
         SyntheticConfig(episodes=3, seed=6, resolution=16, episode_seconds=1.5),
         progress=False,
     )
-
-    def digest():
-        h = hashlib.sha256()
-        for f in sorted(p for p in path.rglob("*") if p.is_file()):
-            h.update(str(f.relative_to(path)).encode() + f.read_bytes())
-        return h.hexdigest()
-
-    before = digest()
-    for p in [path, *path.rglob("*")]:
-        p.chmod(p.stat().st_mode & ~(stat.S_IWUSR | stat.S_IWGRP | stat.S_IWOTH))
-    try:
-        cache = tmp_path / "cache"
+    before = tree_digest(path)
+    cache = tmp_path / "cache"
+    with read_only(path):
         a = _batches(ChunkSource(path, PipelineConfig(), 0, cache).loader("train", 2), 2)
         b = _batches(ChunkSource(path, PipelineConfig(), 0, cache).loader("train", 2), 2)
         assert all(_same(x, y) for x, y in zip(a, b, strict=True))
-    finally:
-        for p in [path, *path.rglob("*")]:
-            p.chmod(p.stat().st_mode | stat.S_IWUSR)
-    assert digest() == before
-    assert os.path.isdir(cache / "stats")
+    assert tree_digest(path) == before
+    assert (cache / "stats").is_dir()
 
 
 def test_chunk_source_builds_each_index_once(play, monkeypatch):

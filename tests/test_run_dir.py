@@ -19,8 +19,8 @@ from pathlib import Path
 import jax
 import numpy as np
 import pytest
+from helpers import TINY_MODEL, read_only, tree_digest
 from hydra import compose, initialize_config_dir
-from tiny_presets import TINY_MODEL
 
 from exumi_jax.cli import ConfigError, to_dataclass
 from exumi_jax.sim.synthetic import SyntheticConfig, generate_dataset
@@ -335,9 +335,7 @@ def test_startup_reads_a_read_only_dataset_once_per_split(tmp_path, monkeypatch,
     split's chunk index is built once (the action statistics build theirs only on a cache
     miss), the second start-up says it reused the cache, and the dataset stays byte-identical.
     """
-    import hashlib
     import logging
-    import stat
 
     from exumi_jax.data import pipeline, stats
     from exumi_jax.training import pretrain
@@ -348,12 +346,6 @@ def test_startup_reads_a_read_only_dataset_once_per_split(tmp_path, monkeypatch,
         SyntheticConfig(episodes=5, seed=2, resolution=16, episode_seconds=2.0),
         progress=False,
     )
-
-    def digest():
-        h = hashlib.sha256()
-        for f in sorted(p for p in path.rglob("*") if p.is_file()):
-            h.update(str(f.relative_to(path)).encode() + f.read_bytes())
-        return h.hexdigest()
 
     calls: dict[str, int] = {}
 
@@ -384,11 +376,9 @@ def test_startup_reads_a_read_only_dataset_once_per_split(tmp_path, monkeypatch,
 
     monkeypatch.setattr(pretrain, "build_model", stop)
     monkeypatch.setenv("EXUMI_CACHE", str(tmp_path / "cache"))
-    before = digest()
-    for p in [path, *path.rglob("*")]:
-        p.chmod(p.stat().st_mode & ~(stat.S_IWUSR | stat.S_IWGRP | stat.S_IWOTH))
+    before = tree_digest(path)
     seen = []
-    try:
+    with read_only(path):
         for i in range(2):
             calls.clear()
             caplog.clear()
@@ -396,13 +386,10 @@ def test_startup_reads_a_read_only_dataset_once_per_split(tmp_path, monkeypatch,
                 with pytest.raises(_StartupDone):
                     run(make_cfg(path, tmp_path / f"run{i}"), progress=False)
             seen.append((dict(calls), caplog.text))
-    finally:
-        for p in [path, *path.rglob("*")]:
-            p.chmod(p.stat().st_mode | stat.S_IWUSR)
     (first, log1), (second, log2) = seen
     assert first == {"open": 1, "split index": 2, "stats index": 1}
     assert "computed and cached" in log1
     assert second == {"open": 1, "split index": 2}
     assert "tactile activity reused from the cache" in log2
     assert "action statistics reused from the cache" in log2
-    assert digest() == before
+    assert tree_digest(path) == before

@@ -4,7 +4,7 @@ runs skipped, interrupted ones resumed, and the paper-style table."""
 import csv
 
 import pytest
-from tiny_presets import TINY_MODEL
+from helpers import TINY_MODEL
 
 from exumi_jax.cli import ConfigError, to_dataclass
 from exumi_jax.sim.synthetic import SyntheticConfig, generate_dataset

@@ -15,7 +15,7 @@ import optax
 import orbax.checkpoint as ocp
 import pytest
 from flax import nnx
-from tiny_presets import TINY_MODEL
+from helpers import TINY_MODEL
 
 from exumi_jax.cli import to_dataclass
 from exumi_jax.data.pipeline import chunk_dataset

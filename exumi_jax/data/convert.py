@@ -47,6 +47,7 @@ __all__ = [
     "UMI_REQUIRED_KEYS",
     "UMI_JPEGXL_KEYS",
     "UmiJpegXl",
+    "check_umi_exportable",
 ]
 
 ORDERS = {

@@ -17,9 +17,8 @@ the seed or the ablation), and a sweep whose runs disagree on them is an error.
 from __future__ import annotations
 
 import json
-import logging
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -45,8 +44,6 @@ __all__ = [
     "last_eval",
     "run_sweep",
 ]
-
-log = logging.getLogger(__name__)
 
 # the paper's table "tpp-mse", in its order
 ABLATIONS = ("full", "no_action", "no_rgb", "history_only", "no_history")
@@ -105,8 +102,6 @@ def run_dir_of(cfg: SweepConfig, ablation: str, seed: int) -> Path:
 def run_config(cfg: SweepConfig, ablation: str, seed: int) -> PretrainConfig:
     """The pretraining config of one run: the sweep's shared settings, the ablation preset,
     ``trainer.seed = seed``, its own run dir."""
-    from dataclasses import replace
-
     return PretrainConfig(
         data=cfg.data,
         model=cfg.model,

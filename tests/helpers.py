@@ -1,0 +1,43 @@
+"""Helpers shared by several test files (not a test file): the tiny TPP shapes of the tests
+that train, and a dataset folder made read-only with a digest of its bytes."""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import stat
+from collections.abc import Iterator
+from pathlib import Path
+
+# a TPP of 16 x 16 frames that compiles and steps in seconds on 2 cores
+TINY_MODEL = {
+    "name": "tiny",
+    "resolution": 16,
+    "rgb_resolution": 16,
+    "vae": {"base_channels": 4, "channel_mult": [1, 2, 2], "latent_channels": 3},
+    "fusion": {"width": 24, "depth": 1, "decoder_depth": 1, "heads": 2},
+    "diffusion": {"width": 32, "depth": 2, "sample_steps": 2},
+    "rgb_width": 4,
+}
+
+
+def tree_digest(path: Path) -> str:
+    """sha256 over every file's relative name and bytes under ``path``."""
+    h = hashlib.sha256()
+    for f in sorted(p for p in path.rglob("*") if p.is_file()):
+        h.update(str(f.relative_to(path)).encode() + f.read_bytes())
+    return h.hexdigest()
+
+
+@contextlib.contextmanager
+def read_only(path: Path) -> Iterator[Path]:
+    """``path`` and everything under it without write permission for the block (``chmod
+    a-w``), given back afterwards so pytest can clean up."""
+    nodes = [path, *path.rglob("*")]
+    for p in nodes:
+        p.chmod(p.stat().st_mode & ~(stat.S_IWUSR | stat.S_IWGRP | stat.S_IWOTH))
+    try:
+        yield path
+    finally:
+        for p in nodes:
+            p.chmod(p.stat().st_mode | stat.S_IWUSR)
