@@ -3,7 +3,7 @@ validation chunks: DDIM from the noise's mean in 1, 2, 4 and 10 steps (``val/mse
 ``trainer.eval_point_steps``), one random sample, and the mean of 2, 4 and 8 samples, each
 beside persistence.
 
-    python benchmarks/point_estimates.py runs/pretrain_tiny_full
+    python benchmarks/point_estimates.py runs/pretrain_tpp_tiny_full
 """
 
 from __future__ import annotations

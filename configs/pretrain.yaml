@@ -1,4 +1,5 @@
-# python -m experiments.pretrain [model=tiny|small|paper] [+ablation=no_action] [key=value ...]
+# python -m experiments.pretrain [method=tpp|byol] [model=tiny|small|paper] [+ablation=no_action]
+#   [key=value ...]
 # Schema: exumi_jax/training/config.py::PretrainConfig (unknown keys are errors).
 defaults:
   - pretrain_schema
@@ -8,7 +9,10 @@ defaults:
   - override hydra/job_logging: stdout
   - _self_
 
-run_dir: runs/pretrain_${model.name}_${ablation.name}
+method: tpp
+run_dir: runs/pretrain_${method}_${model.name}_${ablation.name}
+# method=byol: the single-frame BYOL baseline (byol.* in exumi_jax/models/byol.py::BYOLConfig);
+# it reads the tactile resolution from model.* and no ablation.
 # wandb: offline | online | disabled (default offline); distributed=true calls
 # jax.distributed.initialize() (multi-host).
 # Re-running into the same run_dir resumes from its newest checkpoint that restores (a corrupt

@@ -1,7 +1,8 @@
-"""TPP pretraining.
+"""Pretraining: TPP, or the BYOL baseline.
 
     python -m experiments.pretrain                                   # synthetic default, model=tiny
     python -m experiments.pretrain model=tiny trainer.max_steps=3 +ablation=no_action run_dir=D
+    python -m experiments.pretrain method=byol                       # BYOL on single frames
 
 Re-running the same command resumes from ``run_dir``.
 """
@@ -17,7 +18,7 @@ if __name__ == "__main__":  # first: glibc reads GLIBC_TUNABLES only at process 
 
 from exumi_jax.cli import hydra_entry_point
 from exumi_jax.training.config import PretrainConfig
-from exumi_jax.training.evaluation import beats_persistence_line
+from exumi_jax.training.methods import get_method
 from exumi_jax.training.pretrain import run
 
 
@@ -25,7 +26,7 @@ def pretrain(cfg: PretrainConfig) -> dict:
     result = run(cfg)
     train, ev = result["train"], result["eval"]
     print(f"step {result['step']}: train loss {train.get('train/loss', float('nan')):.4f}")
-    print(beats_persistence_line(ev))
+    print(get_method(cfg.method).summary(ev))
     print(f"checkpoints: {result['checkpoints']}")
     return result
 

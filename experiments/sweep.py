@@ -3,6 +3,7 @@
     python -m experiments.sweep out=sweeps/tiny                       # 5 ablations, seed 0
     python -m experiments.sweep out=D model=tiny trainer.max_steps=300 seeds=[0,1,2]
     python -m experiments.sweep out=D ablations=[full,no_action] data.path=data/cups.zarr
+    python -m experiments.sweep out=D baselines=[byol] probes=true    # + BYOL and the probes
 
 Re-running the same command skips finished runs and resumes interrupted ones.
 """
@@ -22,8 +23,8 @@ import jax
 
 from exumi_jax.cli import hydra_entry_point
 from exumi_jax.data.stats import cache_root
-from exumi_jax.training.sweep import SweepConfig, run_sweep
-from exumi_jax.training.sweep_table import write_results
+from exumi_jax.training.sweep import SweepConfig, run_probes, run_sweep
+from exumi_jax.training.sweep_table import write_probe_results, write_results
 
 
 def _persistent_compile_cache() -> None:
@@ -41,6 +42,9 @@ def sweep(cfg: SweepConfig) -> dict:
     rows = run_sweep(cfg)
     paths = write_results(rows, cfg.out)
     print(paths["table"].read_text())
+    if cfg.probes:
+        paths.update(write_probe_results(run_probes(cfg), cfg.out))
+        print(paths["probe_table"].read_text())
     print(
         f"{len(rows)} runs, {time.perf_counter() - t0:.0f} s this invocation; "
         f"{', '.join(str(p) for p in paths.values())}"

@@ -109,3 +109,57 @@ def test_the_target_starts_as_a_copy_of_the_online_branch():
 def test_bad_config_is_refused():
     with pytest.raises(ValueError, match="target_decay"):
         BYOLConfig(target_decay=1.0)
+
+
+def _run_cfg(data, run_dir, **top):
+    from helpers import TINY_MODEL
+
+    from exumi_jax.cli import to_dataclass
+    from exumi_jax.training.config import PretrainConfig
+
+    trainer = {"max_steps": 6, "batch_size": 4, "eval_every": 6, "checkpoint_every": 6,
+               "log_every": 3, "warmup_steps": 2, "eval_batches": 2}  # fmt: skip
+    return to_dataclass(
+        {"method": "byol", "data": {"path": str(data)}, "model": TINY_MODEL, "trainer": trainer,
+         "byol": {"channels": [4, 8], "feature_dim": 12, "hidden_dim": 16, "projection_dim": 10},
+         "run_dir": str(run_dir), "wandb": "disabled", **top},
+        PretrainConfig,
+    )  # fmt: skip
+
+
+def test_method_byol_trains_through_the_pretraining_loop(tiny_dataset, tmp_path):
+    import json
+
+    from exumi_jax.cli import ConfigError
+    from exumi_jax.training import load_run
+    from exumi_jax.training.methods import get_method
+    from exumi_jax.training.model import model_with_params
+    from exumi_jax.training.pretrain import run
+    from exumi_jax.training.run_dir import ResumeMismatch
+
+    cfg = _run_cfg(tiny_dataset, tmp_path / "b")
+    res = run(cfg, progress=False, return_state=True)
+    ev = res["eval"]
+    assert set(ev) == {"val/byol_loss", "val/feature_std", "val/chunks"}, ev
+    assert 0.0 <= ev["val/byol_loss"] <= 4.0 and ev["val/feature_std"] > 0
+    assert "val BYOL loss" in get_method("byol").summary(ev)
+    rows = [json.loads(x) for x in (tmp_path / "b" / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows if "train/loss" in r] == [3, 6]
+    assert not (tmp_path / "b" / "panels").exists()  # nothing to draw: BYOL predicts no frames
+    # the checkpoint's target is the EMA of the online branch, not a copy and not Adam's
+    params = res["state"]["params"]
+    online, target = jax.tree.leaves(params["online"]), jax.tree.leaves(params["target"])
+    assert any(not np.allclose(a, b) for a, b in zip(online, target, strict=True))
+    # load_run gives the BYOL model with the EMA weights, behind TPP's encode_tactile
+    model, _, loaded = load_run(tmp_path / "b")
+    assert isinstance(model, BYOL) and loaded.method == "byol"
+    hist = jax.random.uniform(jax.random.key(1), (2, 4, 16, 16, 3))
+    want = model_with_params(cfg, res["state"]["ema"]).encode_tactile(hist)
+    np.testing.assert_array_equal(model.encode_tactile(hist), want)
+    # the same run_dir cannot resume as another method
+    with pytest.raises(ResumeMismatch, match='method: "byol" -> "tpp"'):
+        run(_run_cfg(tiny_dataset, tmp_path / "b", method="tpp"), progress=False)
+    with pytest.raises(ConfigError, match="method=byol sees single tactile frames"):
+        _run_cfg(tiny_dataset, tmp_path / "c", ablation={"name": "no_action", "use_action": False})
+    with pytest.raises(ConfigError, match="method must be one of"):
+        _run_cfg(tiny_dataset, tmp_path / "c", method="simclr")

@@ -88,7 +88,7 @@ def test_every_preset_composes_binds_and_validates(group, name):
     _assert_bound(raw, getattr(cfg, group), group)
     if group in ("model", "ablation"):
         assert getattr(cfg, group).name == name
-    assert cfg.run_dir == f"runs/pretrain_{cfg.model.name}_{cfg.ablation.name}"
+    assert cfg.run_dir == f"runs/pretrain_{cfg.method}_{cfg.model.name}_{cfg.ablation.name}"
     assert isinstance(cfg.data.synthetic, SyntheticConfig)
     tpp = tpp_config(cfg)
     assert isinstance(tpp, TPPConfig)

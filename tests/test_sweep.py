@@ -9,8 +9,13 @@ from helpers import TINY_MODEL
 from exumi_jax.cli import ConfigError, to_dataclass
 from exumi_jax.sim.synthetic import SyntheticConfig, generate_dataset
 from exumi_jax.training.pretrain import run
-from exumi_jax.training.sweep import SweepConfig, last_eval, run_sweep
-from exumi_jax.training.sweep_table import summarize, table_markdown, write_results
+from exumi_jax.training.sweep import SweepConfig, last_eval, run_probes, run_sweep
+from exumi_jax.training.sweep_table import (
+    summarize,
+    table_markdown,
+    write_probe_results,
+    write_results,
+)
 
 
 def sweep_cfg(out, data, **kw) -> SweepConfig:
@@ -50,15 +55,18 @@ def test_sweep_trains_each_run_once_and_writes_the_table(tmp_path, data):
     calls = []
 
     def counting_run(cfg, progress=True):
-        calls.append((cfg.ablation.name, cfg.trainer.seed))
+        name = cfg.ablation.name if cfg.method == "tpp" else cfg.method
+        calls.append((name, cfg.trainer.seed))
         return run(cfg, progress=progress)
 
-    cfg = sweep_cfg(tmp_path / "sw", data, ablations=["full", "no_action"], seeds=[3])
+    # two seeds of one ablation: the second compiles nothing new (the other ablations' rows
+    # and switches are checked on stand-in runs below)
+    cfg = sweep_cfg(tmp_path / "sw", data, ablations=["full"], seeds=[3, 4])
     rows = run_sweep(cfg, train=counting_run)
-    assert calls == [("full", 3), ("no_action", 3)]
+    assert calls == [("full", 3), ("full", 4)]
     assert [(r["ablation"], r["seed"], r["steps"]) for r in rows] == [
         ("full", 3, 2),
-        ("no_action", 3, 2),
+        ("full", 4, 2),
     ]
     for r in rows:  # from the run's own metrics.jsonl
         ev = last_eval(r["run_dir"])
@@ -69,13 +77,36 @@ def test_sweep_trains_each_run_once_and_writes_the_table(tmp_path, data):
         got = list(csv.DictReader(f))
     assert {"ablation", "seed", "val_mse", "val_mse_shuffled_actions", "steps", "wall_s",
             "run_dir"} <= set(got[0])  # fmt: skip
-    assert [g["ablation"] for g in got] == ["full", "no_action"]
+    assert [(g["ablation"], g["seed"]) for g in got] == [("full", "3"), ("full", "4")]
     table = paths["table"].read_text()
-    assert table.count("\n| ✓ |") == 2 and "*persistence*" in table and "*mean frame*" in table
+    assert table.count("\n| ✓ | ✓ | ✓ |") == 1 and " +- " in table  # mean +- std of 2 seeds
+    assert "*persistence*" in table and "*mean frame*" in table
     assert paths["plot"].stat().st_size > 0
     # a rerun trains nothing and gives the same rows
     calls.clear()
     assert run_sweep(cfg, train=counting_run) == rows and calls == []
+    # the BYOL baseline and the probes on the same out: full is finished, BYOL trains; the
+    # probe table has TPP, BYOL and the random-init floor, and a rerun probes nothing again
+    more = sweep_cfg(tmp_path / "sw", data, ablations=["full"], seeds=[3], baselines=["byol"],
+                     probes=True, probe_train_chunks=24,
+                     byol={"channels": [4, 8], "feature_dim": 12, "hidden_dim": 16})  # fmt: skip
+    calls.clear()
+    assert run_sweep(more, train=counting_run) == rows[:1]
+    assert (
+        calls == [("byol", 3)] and last_eval(tmp_path / "sw" / "runs" / "byol_seed3")["step"] == 2
+    )
+    probes = run_probes(more)
+    assert [(p["encoder"], p["method"]) for p in probes] == [
+        ("full", "tpp"), ("byol", "byol"), ("random", "random")
+    ]  # fmt: skip
+    assert (
+        probes[1]["feature_dim"] == 12 and probes[0]["feature_dim"] == TINY_MODEL["fusion"]["width"]
+    )
+    assert len({p["val_chunks"] for p in probes}) == 1  # the same validation chunks for all
+    table = write_probe_results(probes, more.out)["probe_table"].read_text()
+    assert all(f"| {name} |" in table for name in ("full", "byol", "random"))
+    assert "*train mean / majority class*" in table
+    assert run_probes(more, probe=lambda cfg: pytest.fail(f"probed {cfg.encoder} again")) == probes
 
 
 def _fake_train(fail_on=None):
@@ -138,3 +169,5 @@ def test_bad_sweep_configs_are_refused(tmp_path, data):
         sweep_cfg(tmp_path, data, ablations=["full", "no_touch"])
     with pytest.raises(ConfigError, match="seeds must be distinct"):
         sweep_cfg(tmp_path, data, seeds=[1, 1])
+    with pytest.raises(ConfigError, match="baselines can be"):
+        sweep_cfg(tmp_path, data, baselines=["simclr"])

@@ -53,11 +53,17 @@ class BYOLConfig:
 
     def __post_init__(self) -> None:
         if not self.channels:
-            raise ValueError("channels must name at least one level")
+            raise ValueError("byol.channels must name at least one level")
+        if min(self.channels) < 1 or min(self.blocks, self.feature_dim, self.hidden_dim) < 1:
+            raise ValueError("byol.channels, blocks, feature_dim and hidden_dim must be >= 1")
+        if self.projection_dim < 1:
+            raise ValueError(f"byol.projection_dim must be >= 1, got {self.projection_dim}")
         if not 0.0 <= self.target_decay < 1.0:
-            raise ValueError(f"target_decay must be in [0, 1), got {self.target_decay}")
+            raise ValueError(f"byol.target_decay must be in [0, 1), got {self.target_decay}")
         if not 0.0 <= self.blur_prob <= 1.0:
-            raise ValueError(f"blur_prob must be in [0, 1], got {self.blur_prob}")
+            raise ValueError(f"byol.blur_prob must be in [0, 1], got {self.blur_prob}")
+        if min(self.noise_std, self.gain, self.brightness) < 0:
+            raise ValueError("byol.noise_std, gain and brightness must be >= 0")
 
 
 class FrameEncoder(nnx.Module):

@@ -10,6 +10,7 @@ from dataclasses import dataclass, field, fields
 from typing import ClassVar
 
 from exumi_jax.data.pipeline import PipelineConfig
+from exumi_jax.models.byol import BYOLConfig
 from exumi_jax.models.tpp import TPPArchitecture, TPPConfig
 from exumi_jax.sim.default_dataset import DataConfig
 from exumi_jax.training.state import OptimConfig
@@ -17,6 +18,7 @@ from exumi_jax.training.state import OptimConfig
 __all__ = ["ModelConfig", "AblationConfig", "TrainerConfig", "PretrainConfig", "tpp_config"]
 
 WANDB_MODES = ("offline", "online", "disabled")
+METHODS = ("tpp", "byol")
 RESUME_MODES = ("auto", "force")
 
 
@@ -160,11 +162,17 @@ class TrainerConfig(OptimConfig):
 
 @dataclass
 class PretrainConfig:
+    """``configs/pretrain.yaml``. ``method``: ``tpp`` (the model of ``model.*`` and
+    ``ablation.*``) or ``byol`` (the single-frame baseline of ``byol.*``; it takes only the
+    tactile resolution from ``model.*``, and no ablation)."""
+
+    method: str = "tpp"
     data: DataConfig = field(default_factory=DataConfig)
     model: ModelConfig = field(default_factory=ModelConfig)
     trainer: TrainerConfig = field(default_factory=TrainerConfig)
     ablation: AblationConfig = field(default_factory=AblationConfig)
     pipeline: PipelineConfig = field(default_factory=PipelineConfig)
+    byol: BYOLConfig = field(default_factory=BYOLConfig)
     run_dir: str = "runs/pretrain"
     wandb: str = "offline"  # offline | online | disabled
     distributed: bool = False  # call jax.distributed.initialize() (multi-host)
@@ -174,6 +182,14 @@ class PretrainConfig:
 
     def __post_init__(self) -> None:
         p = []
+        if self.method not in METHODS:
+            p.append(f"method must be one of {', '.join(METHODS)}, got {self.method!r}")
+        a = self.ablation
+        if self.method == "byol" and not (a.use_history and a.use_action and a.use_rgb):
+            p.append(
+                f"method=byol sees single tactile frames only: ablation {a.name!r} switches off "
+                "inputs it never uses; leave ablation at full"
+            )
         if self.wandb not in WANDB_MODES:
             p.append(f"wandb must be offline, online or disabled, got {self.wandb!r}")
         if self.resume not in RESUME_MODES:
@@ -197,7 +213,8 @@ class PretrainConfig:
             )
         if not 0.0 <= pl.share_threshold <= 1.0:
             p.append(f"pipeline.share_threshold must be in [0, 1], got {pl.share_threshold}")
-        if self.model.diffusion.prediction == "eps" and self.trainer.eval_point_steps == 1:
+        tpp = self.method == "tpp"
+        if tpp and self.model.diffusion.prediction == "eps" and self.trainer.eval_point_steps == 1:
             p.append(
                 "trainer.eval_point_steps=1 takes the head's x0 estimate at the highest noise "
                 "level, which an eps head (model.diffusion.prediction=eps) cannot give: set "

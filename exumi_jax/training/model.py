@@ -1,7 +1,11 @@
-"""Building TPP from a config, loading VAE weights, and loading a trained run back.
+"""Building the pretrained model (TPP, or BYOL with ``method=byol``) from a config, loading VAE
+weights, and loading a trained run back.
 
-    model, normalizer, cfg = load_run("runs/pretrain_tiny_full")    # EMA weights, newest step
+    model, normalizer, cfg = load_run("runs/pretrain_tpp_tiny_full")  # EMA weights, newest step
     z = model.encode_tactile(history)       # (B, 4, H, W, 3) float32 in [0, 1] -> features
+
+Both models have ``encode_tactile(history, actions=None) -> (B, D)``, ``loss(batch, key, step)``,
+``batch_keys`` and (BYOL) ``frozen_modules``, so the probes and the policy take either.
 
 ``load_run`` is what the probes, the policy and the export use: it reads only the run's
 checkpoint (the saved config, the action statistics and the train state), never the dataset or
@@ -21,26 +25,34 @@ from flax import nnx
 
 from exumi_jax.cli import to_dataclass
 from exumi_jax.data.stats import ActionNormalizer
+from exumi_jax.models.byol import BYOL
 from exumi_jax.models.tpp import TPP
 from exumi_jax.training.config import PretrainConfig, tpp_config
 from exumi_jax.training.state import init_state, make_optimizer
 from exumi_jax.training.step import ModelBinder
 
-__all__ = ["build_model", "load_vae_params", "model_with_params", "load_run"]
+__all__ = ["build_model", "frozen", "load_vae_params", "model_with_params", "load_run"]
 
 # keys that runs of earlier versions saved and this version no longer has
 REMOVED_KEYS = (("pipeline", "value_range"),)  # images are always [0, 1] into the models
 
 
-def build_model(cfg: PretrainConfig, vae_weights: bool = True) -> TPP:
-    """A freshly initialised TPP for ``cfg`` (seeded by ``cfg.trainer.seed``; computing in
-    ``cfg.trainer.compute_dtype``), with ``cfg.model.vae_weights`` loaded when given and
+def build_model(cfg: PretrainConfig, vae_weights: bool = True) -> TPP | BYOL:
+    """A freshly initialised model of ``cfg.method`` (seeded by ``cfg.trainer.seed``). TPP
+    computes in ``cfg.trainer.compute_dtype`` and gets ``cfg.model.vae_weights`` when given and
     ``vae_weights`` is on."""
+    if cfg.method == "byol":
+        return BYOL(cfg.byol, rngs=nnx.Rngs(cfg.trainer.seed))
     dtype = jnp.bfloat16 if cfg.trainer.compute_dtype == "bfloat16" else None
     model = TPP(tpp_config(cfg), rngs=nnx.Rngs(cfg.trainer.seed), dtype=dtype)
     if vae_weights and cfg.model.vae_weights:
         load_vae_params(model, cfg.model.vae_weights)
     return model
+
+
+def frozen(model: TPP | BYOL) -> tuple[str, ...]:
+    """The model's top-level modules that its train step, not the optimizer, sets."""
+    return tuple(getattr(model, "frozen_modules", ()))
 
 
 def _name(path_keys) -> str:
@@ -68,8 +80,10 @@ def load_vae_params(model: TPP, path: str) -> None:
     nnx.update(model.vae, state)
 
 
-def model_with_params(cfg: PretrainConfig, params: Any, model: TPP | None = None) -> TPP:
-    """The TPP of ``cfg`` holding ``params`` (a pure parameter dict, e.g. a train state's
+def model_with_params(
+    cfg: PretrainConfig, params: Any, model: TPP | BYOL | None = None
+) -> TPP | BYOL:
+    """The model of ``cfg`` holding ``params`` (a pure parameter dict, e.g. a train state's
     ``"ema"``); ``model``: an already built one of ``cfg`` to take the structure from."""
     model = build_model(cfg, vae_weights=False) if model is None else model
     graphdef, template, rest = nnx.split(model, nnx.Param, ...)
@@ -78,7 +92,7 @@ def model_with_params(cfg: PretrainConfig, params: Any, model: TPP | None = None
 
 def load_run(
     run_dir: str | Path, step: int | None = None
-) -> tuple[TPP, ActionNormalizer, PretrainConfig]:
+) -> tuple[TPP | BYOL, ActionNormalizer, PretrainConfig]:
     """``(model with the EMA weights, action normalizer, config)`` of a pretraining run at
     ``step`` (None = its newest checkpoint).
 
@@ -102,7 +116,7 @@ def load_run(
         cfg = to_dataclass(saved, PretrainConfig)
         model = build_model(cfg, vae_weights=False)
         _, template, _ = nnx.split(model, nnx.Param, ...)
-        tx = make_optimizer(cfg.trainer.optim(), nnx.to_pure_dict(template))
+        tx = make_optimizer(cfg.trainer.optim(), nnx.to_pure_dict(template), frozen(model))
         abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, init_state(model, tx, 0)[2])
         state = manager.restore(
             step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract))

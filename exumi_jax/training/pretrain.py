@@ -1,10 +1,12 @@
-"""The TPP pretraining loop, in labelled sections (big_vision style).
+"""The pretraining loop (TPP, or the BYOL baseline with ``method=byol``), in labelled sections
+(big_vision style); what differs between the methods is in ``methods.py``.
 
 ``run(cfg)`` trains from scratch or resumes from ``cfg.run_dir`` (model, optimizer, EMA, step,
 RNG and the data iterator are all restored, so a resumed run continues exactly). It writes
 ``metrics.jsonl`` (train rows: ``train/*``, ``lr``, ``grad_norm``, ``samples_per_s``,
 ``data_wait_s``; eval rows: ``val/mse`` beside ``val/mse_persistence``, ``val/mse_mean_frame``,
-``val/mse_shuffled_actions`` and ``val/mse_per_step``, see ``evaluation.py``), eval panels under
+``val/mse_shuffled_actions`` and ``val/mse_per_step``, see ``evaluation.py``; BYOL:
+``val/byol_loss``, ``val/feature_std``, see ``methods.py``), eval panels under
 ``panels/`` and checkpoints under ``checkpoints/``.
 
 One run owns ``run_dir`` (see ``run_dir.py``): ``run_dir/.lock`` is taken before anything there
@@ -34,16 +36,15 @@ from exumi_jax.data.pipeline import ChunkSource
 from exumi_jax.sim.default_dataset import resolve_dataset
 from exumi_jax.training.checkpoint import Checkpointer
 from exumi_jax.training.config import PretrainConfig
-from exumi_jax.training.evaluation import evaluate_predictions
 from exumi_jax.training.logger import MetricsLogger, save_panel
 from exumi_jax.training.memory import release_host_memory
-from exumi_jax.training.model import build_model
+from exumi_jax.training.methods import get_method
+from exumi_jax.training.model import build_model, frozen
 from exumi_jax.training.run_dir import RunDirLock, check_resume, set_aside_metrics, trim_metrics
 from exumi_jax.training.state import init_state, lr_schedule, make_optimizer
 from exumi_jax.training.step import (
     ModelBinder,
     make_mesh,
-    make_predict,
     make_train_step,
     replicate,
     shard_batch,
@@ -55,15 +56,15 @@ log = logging.getLogger(__name__)
 
 
 def evaluate(
-    predict, params, loader, mesh, key, max_batches: int, sample=None, keys=TPP_KEYS
+    evaluator, params, loader, mesh, key, max_batches: int, keys=TPP_KEYS
 ) -> tuple[dict[str, Any], tuple | None]:
-    """Val pixel MSE of DDIM predictions beside persistence, the mean frame and shuffled actions
-    (:mod:`exumi_jax.training.evaluation`); ``max_batches`` 0 = the whole validation set. The
-    val loader yields the same fixed chunks in the same order on every call."""
+    """One eval of the method's ``evaluator`` (:mod:`exumi_jax.training.methods`) over the
+    validation loader; ``max_batches`` 0 = the whole validation set. The val loader yields the
+    same fixed chunks in the same order on every call."""
     it = iter(loader)
     try:
         pairs = ((host, shard_batch(host, mesh, keys)) for host in it)
-        return evaluate_predictions(predict, params, pairs, key, max_batches or None, sample)
+        return evaluator(params, pairs, key, max_batches or None)
     finally:
         if hasattr(it, "close"):
             it.close()
@@ -75,7 +76,7 @@ def run(
     stop_at: int | None = None,
     return_state: bool = False,
 ) -> dict[str, Any]:
-    """Train (or resume) TPP; returns the last train and eval metrics and the checkpoint dir
+    """Train (or resume) the model of ``cfg.method``; returns the last train and eval metrics and the checkpoint dir
     (and, with ``return_state``, the final train state under ``"state"``).
 
     ``stop_at`` ends this invocation early at that step (with a checkpoint), as a preemption
@@ -170,19 +171,19 @@ def _train(
         )
 
     # ---------------------------------------------------------------- model, optimizer, state
+    method = get_method(cfg.method)
     model = build_model(cfg)
     _, template, _ = nnx.split(model, nnx.Param, ...)
     optim = tr.optim()
-    tx = make_optimizer(optim, nnx.to_pure_dict(template))
+    tx = make_optimizer(optim, nnx.to_pure_dict(template), frozen(model))
     graphdef, rest, state = init_state(model, tx, tr.seed)
     batch_keys = model.batch_keys  # what the step moves to the devices (exumi_jax.batch)
     del model
     release_host_memory(clear_jax_caches=True)  # the eager initialisers' programs (see memory.py)
     bind = ModelBinder(graphdef, template, rest)
     dtype = jnp.bfloat16 if tr.compute_dtype == "bfloat16" else jnp.float32
-    train_step = make_train_step(bind, tx, tr.ema_decay, dtype)
-    predict = make_predict(bind, tr.eval_point_steps, temperature=0.0)  # the point prediction
-    sample = make_predict(bind, tr.eval_sample_steps)  # one random sample per chunk
+    train_step = make_train_step(bind, tx, tr.ema_decay, dtype, method.post_update(cfg))
+    evaluator = method.evaluator(bind, cfg)
 
     # ---------------------------------------------------------------- resume
     data_it = iter(loader)
@@ -252,17 +253,11 @@ def _train(
                 wait, t_log, n_log = 0.0, time.perf_counter(), 0
             if val_loader is not None and (step % tr.eval_every == 0 or step == tr.max_steps):
                 last_eval, panel = evaluate(
-                    predict,
-                    state["ema"],
-                    val_loader,
-                    mesh,
-                    eval_key,
-                    tr.eval_batches,
-                    sample,
-                    batch_keys,
+                    evaluator, state["ema"], val_loader, mesh, eval_key, tr.eval_batches, batch_keys
                 )
                 if last_eval:
                     logger.log(step, last_eval)
+                if panel is not None:
                     png = save_panel(run_dir / "panels" / f"step_{step:07d}.png", *panel)
                     logger.image(step, "val/panel", png)
             if step % tr.checkpoint_every == 0 or step in (tr.max_steps, end):

@@ -308,7 +308,7 @@ class RunDirLock:
 # keys no resume check looks at: where the run lives and how it reports
 IGNORED = ("run_dir", "wandb", "distributed", "resume")
 # changes that never fit the saved state (parameter shapes, optimizer tree, inputs)
-STRUCTURAL = ("model", "ablation", "trainer.train_vae")
+STRUCTURAL = ("method", "model", "ablation", "byol", "trainer.train_vae")
 # ... except these: memory/compute choices and the initialisation (the restore overwrites it)
 STRUCTURAL_EXCEPT = (
     "model.vae_weights",

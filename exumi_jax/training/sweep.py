@@ -3,6 +3,14 @@ after another through :func:`exumi_jax.training.pretrain.run`, and the paper's M
 
     rows = run_sweep(cfg)         # cfg: SweepConfig (configs/sweep.yaml)
     write_results(rows, cfg.out)  # results.csv, table.md, table.png
+    probes = run_probes(cfg)      # probes=true: probe_results.csv, probe_table.md
+
+``baselines=[byol]`` also trains the BYOL baseline (``method=byol``) for every seed with the same
+data and budget, in ``out/runs/byol_seed<seed>``; it predicts no frames, so it has no row in the
+MSE table, only in the probe table. ``probes=true`` probes every run's encoder
+(:mod:`exumi_jax.training.probe`) and, per seed, a randomly initialised TPP of ``model.*`` (the
+floor), on the same data, training chunks and validation chunks; a probe already written for a
+run's final step is not redone.
 
 Each (ablation, seed) trains in ``out/runs/<ablation>_seed<seed>``; ``wall_s`` is the time
 sweeps spent on it, summed over interrupted and resumed invocations. A run whose last eval row
@@ -27,6 +35,7 @@ import yaml
 
 from exumi_jax.cli import CONFIG_DIR, to_dataclass
 from exumi_jax.data.pipeline import PipelineConfig
+from exumi_jax.models.byol import BYOLConfig
 from exumi_jax.sim.default_dataset import DataConfig
 from exumi_jax.training.config import (
     WANDB_MODES,
@@ -43,10 +52,12 @@ __all__ = [
     "run_config",
     "last_eval",
     "run_sweep",
+    "run_probes",
 ]
 
 # the paper's table "tpp-mse", in its order
 ABLATIONS = ("full", "no_action", "no_rgb", "history_only", "no_history")
+BASELINES = ("byol",)  # pretraining methods other than TPP a sweep can train beside it
 SWEEP_FILE = "sweep.json"  # per run dir: the wall time sweeps spent on it
 
 
@@ -71,6 +82,10 @@ class SweepConfig:
     model: ModelConfig = field(default_factory=ModelConfig)
     trainer: TrainerConfig = field(default_factory=TrainerConfig)
     pipeline: PipelineConfig = field(default_factory=PipelineConfig)
+    baselines: list[str] = field(default_factory=list)  # [byol]: train BYOL per seed too
+    byol: BYOLConfig = field(default_factory=BYOLConfig)
+    probes: bool = False  # probe every run's encoder and a random-init floor per seed
+    probe_train_chunks: int = 2048
     wandb: str = "disabled"  # offline | online | disabled, for every run
     progress: bool = True
 
@@ -91,6 +106,10 @@ class SweepConfig:
                 p.append(str(err))
         if self.wandb not in WANDB_MODES:
             p.append(f"wandb must be offline, online or disabled, got {self.wandb!r}")
+        if unknown := [b for b in self.baselines if b not in BASELINES]:
+            p.append(f"baselines can be {list(BASELINES)}, got {unknown}")
+        if self.probe_train_chunks < 1:
+            p.append(f"probe_train_chunks must be >= 1, got {self.probe_train_chunks}")
         if p:
             raise ValueError("; ".join(p))
 
@@ -99,22 +118,25 @@ def run_dir_of(cfg: SweepConfig, ablation: str, seed: int) -> Path:
     return Path(cfg.out) / "runs" / f"{ablation}_seed{seed}"
 
 
-def run_config(cfg: SweepConfig, ablation: str, seed: int) -> PretrainConfig:
-    """The pretraining config of one run: the sweep's shared settings, the ablation preset,
-    ``trainer.seed = seed``, its own run dir."""
+def run_config(cfg: SweepConfig, name: str, seed: int) -> PretrainConfig:
+    """The pretraining config of one run: the sweep's shared settings, the ablation preset (or
+    the baseline method ``name``), ``trainer.seed = seed``, its own run dir."""
+    baseline = name in BASELINES
     return PretrainConfig(
+        method=name if baseline else "tpp",
         data=cfg.data,
         model=cfg.model,
         trainer=replace(cfg.trainer, seed=seed),
-        ablation=load_ablation(ablation),
+        ablation=AblationConfig() if baseline else load_ablation(name),
         pipeline=cfg.pipeline,
-        run_dir=str(run_dir_of(cfg, ablation, seed)),
+        byol=cfg.byol,
+        run_dir=str(run_dir_of(cfg, name, seed)),
         wandb=cfg.wandb,
     )
 
 
 def last_eval(run_dir: str | Path) -> dict[str, Any] | None:
-    """The last row of ``run_dir/metrics.jsonl`` that holds ``val/mse``, or None."""
+    """The last eval row (one with ``val/`` keys) of ``run_dir/metrics.jsonl``, or None."""
     path = Path(run_dir) / "metrics.jsonl"
     if not path.is_file():
         return None
@@ -122,7 +144,7 @@ def last_eval(run_dir: str | Path) -> dict[str, Any] | None:
     for line in path.read_text().splitlines():
         if line.strip():
             r = json.loads(line)
-            if "val/mse" in r:
+            if any(k.startswith("val/") for k in r):
                 row = r
     return row
 
@@ -138,14 +160,14 @@ def _save_state(run_dir: Path, state: dict[str, Any]) -> None:
 
 
 def run_sweep(cfg: SweepConfig, train=None) -> list[dict[str, Any]]:
-    """Train every (ablation, seed) not finished yet, one after another; returns one result row
-    per run (see :func:`result_row`). ``train``: the training function (default
-    :func:`exumi_jax.training.pretrain.run`), for tests."""
+    """Train every (ablation or baseline, seed) not finished yet, one after another; returns one
+    result row per TPP run (see :func:`result_row`; the baselines have no MSE). ``train``: the
+    training function (default :func:`exumi_jax.training.pretrain.run`), for tests."""
     if train is None:
         from exumi_jax.training.pretrain import run as train
     steps = cfg.trainer.max_steps
     rows = []
-    jobs = [(a, s) for a in cfg.ablations for s in cfg.seeds]
+    jobs = [(a, s) for a in [*cfg.ablations, *cfg.baselines] for s in cfg.seeds]
     for i, (ablation, seed) in enumerate(jobs):
         run_dir = run_dir_of(cfg, ablation, seed)
         state = _sweep_state(run_dir)
@@ -167,7 +189,8 @@ def run_sweep(cfg: SweepConfig, train=None) -> list[dict[str, Any]]:
                 f"{run_dir}: no eval row in metrics.jsonl; the data has no validation split "
                 "(see pipeline.val_every), so the sweep has nothing to compare"
             )
-        rows.append(result_row(ablation, seed, ev, state, run_dir))
+        if ablation not in BASELINES:
+            rows.append(result_row(ablation, seed, ev, state, run_dir))
     _check_same_baselines(rows)
     return rows
 
@@ -207,3 +230,45 @@ def _check_same_baselines(rows: list[dict[str, Any]]) -> None:
                 f"the runs were not evaluated on the same validation chunks ({key} differs: "
                 f"{sorted(set(values.tolist()))}); give every run the same data and pipeline"
             )
+
+
+def run_probes(cfg: SweepConfig, probe=None) -> list[dict[str, Any]]:
+    """Probe every run of the sweep (trained by :func:`run_sweep`) and a random-init TPP per
+    seed; returns one row per (encoder, seed) with its ``probe.json`` (see
+    :mod:`exumi_jax.training.probe`). ``probe``: the probing function, for tests."""
+    from exumi_jax.training.probe import ProbeConfig, run_probe
+
+    probe = probe or run_probe
+    out = []
+    names = [*cfg.ablations, *cfg.baselines, "random"]
+    for name in names:
+        for seed in cfg.seeds:
+            run_dir = run_dir_of(cfg, name, seed)
+            result_path = run_dir / "probe" / "probe.json"
+            step = None if name == "random" else (last_eval(run_dir) or {}).get("step")
+            if result_path.is_file():
+                result = json.loads(result_path.read_text())
+                if result.get("trained_steps") == step:
+                    out.append(_probe_row(name, seed, result))
+                    continue
+            print(f"probe {name} seed {seed}", flush=True)
+            pcfg = ProbeConfig(
+                encoder="random" if name == "random" else str(run_dir),
+                out=str(run_dir / "probe"),
+                data=cfg.data,
+                model=cfg.model,
+                pipeline=cfg.pipeline,
+                seed=seed,
+                train_chunks=cfg.probe_train_chunks,
+                progress=cfg.progress,
+            )
+            result = dict(probe(pcfg), trained_steps=step)
+            result_path.write_text(json.dumps(result, indent=2))
+            out.append(_probe_row(name, seed, result))
+    return out
+
+
+def _probe_row(name: str, seed: int, result: dict[str, Any]) -> dict[str, Any]:
+    """A probe result under the sweep's name for its encoder (``full``, ``byol``, ``random``);
+    ``encoder_path`` is the run dir it was loaded from."""
+    return {**result, "encoder": name, "encoder_path": result["encoder"], "seed": seed}

@@ -1,7 +1,9 @@
 """A sweep's results as files: ``results.csv`` (one row per run), ``table.md`` (the paper's
 table "tpp-mse": Tactile History / Action Input / RGB Image and MSE, mean +- std over seeds,
 best in bold, the no-learning baselines below) and ``table.png`` (a bar chart with the seeds'
-spread and the persistence line)."""
+spread and the persistence line); with probes, ``probe_results.csv`` (one row per encoder and
+seed) and ``probe_table.md`` (mean +- std over seeds per encoder and label, the no-learning
+floors below)."""
 
 from __future__ import annotations
 
@@ -11,7 +13,14 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["write_results", "summarize", "table_markdown"]
+__all__ = [
+    "write_results",
+    "summarize",
+    "table_markdown",
+    "probe_rows",
+    "probe_markdown",
+    "write_probe_results",
+]
 
 CHECK, CROSS = "✓", "✗"
 
@@ -125,3 +134,85 @@ def write_results(rows: list[dict[str, Any]], out: str | Path) -> dict[str, Path
     md = out / "table.md"
     md.write_text(table_markdown(rows))
     return {"csv": csv_path, "table": md, "plot": _bar_chart(rows, out / "table.png")}
+
+
+# ------------------------------------------------------------------------------------ probes
+
+# per label kind: (headline metric, lower is better), and the metrics kept in the CSV
+PROBE_METRICS = {
+    "regression": (("rmse", True), ("rmse", "r2", "rmse_train_mean")),
+    "classification": (("accuracy", False), ("accuracy", "f1", "chance_accuracy", "chance_f1")),
+}
+
+
+def probe_rows(results: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Flat rows (``encoder``, ``seed``, ``<label>_<metric>`` ...) of :func:`run_probes`'s
+    results."""
+    rows = []
+    for res in results:
+        row = {"encoder": res["encoder"], "seed": res["seed"]}
+        for label, m in res["labels"].items():
+            for key in PROBE_METRICS[m["kind"]][1]:
+                row[f"{label}_{key}"] = m[key]
+        rows.append(dict(row, trained_steps=res.get("trained_steps"), run_dir=res.get("out")))
+    return rows
+
+
+def probe_markdown(results: list[dict[str, Any]]) -> str:
+    """One row per encoder: per label its headline metric (RMSE for regressions, accuracy for
+    classes) as mean +- std over seeds, the best in bold; the floors (the train-mean predictor,
+    the majority class) as the last row."""
+    labels = list(results[0]["labels"])
+    kinds = {label: results[0]["labels"][label]["kind"] for label in labels}
+    names = list(dict.fromkeys(r["encoder"] for r in results))
+    cells: dict[str, dict[str, tuple[float, float]]] = {}
+    for name in names:
+        runs = [r for r in results if r["encoder"] == name]
+        cells[name] = {}
+        for label in labels:
+            key = PROBE_METRICS[kinds[label]][0][0]
+            v = np.array([r["labels"][label][key] for r in runs], dtype=np.float64)
+            cells[name][label] = (float(v.mean()), float(v.std(ddof=1)) if len(v) > 1 else 0.0)
+    head = [
+        f"{label} ({'RMSE' if kinds[label] == 'regression' else 'accuracy'})" for label in labels
+    ]
+    lines = ["| encoder | " + " | ".join(head) + " |", "|---|" + "---|" * len(labels)]
+    for name in names:
+        row = []
+        for label in labels:
+            lower = PROBE_METRICS[kinds[label]][0][1]
+            values = [cells[n][label][0] for n in names]
+            best = min(values) if lower else max(values)
+            mean, std = cells[name][label]
+            text = f"{mean:.4g} +- {std:.2g}" if std else f"{mean:.4g}"
+            row.append(f"**{text}**" if mean == best and len(names) > 1 else text)
+        lines.append(f"| {name} | " + " | ".join(row) + " |")
+    floors = []
+    for label in labels:
+        key = "rmse_train_mean" if kinds[label] == "regression" else "chance_accuracy"
+        floors.append(f"{np.mean([r['labels'][label][key] for r in results]):.4g}")
+    lines.append("| *train mean / majority class* | " + " | ".join(floors) + " |")
+    seeds = sorted({r["seed"] for r in results})
+    lines += [
+        "",
+        f"Linear probes of the frozen encoders on the synthetic ground truth of the current "
+        f"frame: fit on {results[0]['train_chunks']} training chunks, scored on the same "
+        f"{results[0]['val_chunks']} validation chunks of held-out episodes; mean +- std over "
+        f"seeds {seeds}. Best per column in bold (lowest RMSE, highest accuracy).",
+    ]
+    return "\n".join(lines) + "\n"
+
+
+def write_probe_results(results: list[dict[str, Any]], out: str | Path) -> dict[str, Path]:
+    """``out/probe_results.csv`` and ``out/probe_table.md``; returns their paths."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    rows = probe_rows(results)
+    csv_path = out / "probe_results.csv"
+    with csv_path.open("w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(dict.fromkeys(k for r in rows for k in r)))
+        writer.writeheader()
+        writer.writerows(rows)
+    md = out / "probe_table.md"
+    md.write_text(probe_markdown(results))
+    return {"probe_csv": csv_path, "probe_table": md}

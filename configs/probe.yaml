@@ -1,0 +1,20 @@
+# python -m experiments.probe encoder=RUN_DIR|random [out=DIR] [data.path=P] [key=value ...]
+# Schema: exumi_jax/training/probe.py::ProbeConfig (unknown keys are errors). Linear probes of a
+# frozen tactile encoder on the synthetic ground truth of the current frame (forces, contact
+# centre, slip, object), fit on training chunks, scored on the fixed validation chunks of the
+# held-out episodes. encoder=random: a randomly initialised TPP of model.* (the floor). With a
+# run and data.path empty, the run's own dataset and pipeline are used. Writes DIR/probe.json
+# and DIR/probe.md (default DIR: RUN_DIR/probe, or runs/probe_random_<model>_s<seed>).
+defaults:
+  - probe_schema
+  - data: synthetic
+  - model: tiny
+  - override hydra/job_logging: stdout
+  - _self_
+
+hydra:
+  run:
+    dir: .
+  output_subdir: null
+  job:
+    chdir: false

@@ -1,0 +1,241 @@
+"""Representation probes: how much of the contact state a frozen tactile encoder's features hold.
+
+    python -m experiments.probe encoder=runs/pretrain_tpp_tiny_full     # or a BYOL run
+    python -m experiments.probe encoder=random model=tiny               # the random-init floor
+
+The encoder (a pretraining run's EMA weights through :func:`~exumi_jax.training.model.load_run`,
+or ``random``: a freshly initialised TPP of ``model.*``, the floor a pretrained encoder must
+beat) maps each chunk's tactile history to ``encode_tactile(history) -> (B, D)``, without
+actions (a policy has none for the future). Linear probes (:mod:`linear_probe`) fit the
+synthetic ground truth of the *current* frame (the last history frame) on chunks of the
+training episodes and are scored on the fixed validation chunks of the held-out episodes:
+
+| label | source | probe | metric |
+|---|---|---|---|
+| ``normal_force`` | ``sim_normal_force`` (2 pads) | ridge | RMSE (N), R^2 |
+| ``tangential_force`` | ``sim_tangential_force`` (2 pads x u, v) | ridge | RMSE (N), R^2 |
+| ``contact_center`` | ``sim_contact_center`` (2 pads x u, v; pads in contact) | ridge | RMSE (pad image fraction), R^2 |
+| ``slip`` | ``sim_slip`` | one-hot ridge | accuracy, F1 |
+| ``object_id`` | ``sim_object_id`` | one-hot ridge | accuracy, macro F1 |
+
+Each regression reports the train-mean predictor's RMSE beside the probe's, each
+classification the majority class's accuracy and F1: a probe that does not beat them has found
+nothing. Results go to ``out/probe.json`` (one entry per label) and ``out/probe.md``.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import jax
+import numpy as np
+from flax import nnx
+from tqdm import tqdm
+
+from exumi_jax.batch import CURRENT, FRAME_INDICES, TACTILE_HISTORY
+from exumi_jax.data.pipeline import ChunkSource, PipelineConfig
+from exumi_jax.sim.default_dataset import DataConfig, resolve_dataset
+from exumi_jax.training.config import ModelConfig, PretrainConfig
+from exumi_jax.training.linear_probe import fit_probe
+from exumi_jax.training.model import build_model, load_run
+
+__all__ = ["ProbeConfig", "LABELS", "probe_labels", "encode_chunks", "run_probe", "probe_table"]
+
+# name -> (dataset key, kind, unit)
+LABELS = {
+    "normal_force": ("sim_normal_force", "regression", "N"),
+    "tangential_force": ("sim_tangential_force", "regression", "N"),
+    "contact_center": ("sim_contact_center", "regression", "pad image fraction"),
+    "slip": ("sim_slip", "classification", ""),
+    "object_id": ("sim_object_id", "classification", ""),
+}
+
+
+@dataclass
+class ProbeConfig:
+    """``configs/probe.yaml``. ``encoder``: a pretraining run directory or ``random``;
+    ``out``: where ``probe.json`` goes (default ``RUN_DIR/probe``, or
+    ``runs/probe_random_<model>_s<seed>``); ``step``: the run's checkpoint (0 = newest).
+    ``data.*`` / ``pipeline.*``: the dataset and chunking; with a run and ``data.path`` left
+    empty, the run's own. ``model.*``: the architecture of ``encoder=random``. ``seed``: the
+    random init and the training chunks drawn; ``train_chunks`` of them are fit on."""
+
+    encoder: str = "???"
+    out: str = ""
+    step: int = 0
+    data: DataConfig = field(default_factory=DataConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    pipeline: PipelineConfig = field(default_factory=PipelineConfig)
+    seed: int = 0
+    train_chunks: int = 2048
+    batch_size: int = 32
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        if not self.encoder:
+            raise ValueError("encoder must be a pretraining run directory or 'random'")
+        for key in ("train_chunks", "batch_size"):
+            if getattr(self, key) < 1:
+                raise ValueError(f"{key} must be >= 1, got {getattr(self, key)}")
+        if self.step < 0 or self.seed < 0:
+            raise ValueError(f"step and seed must be >= 0, got {self.step} and {self.seed}")
+
+
+def probe_labels(store, episodes: np.ndarray, frames: np.ndarray) -> dict[str, tuple]:
+    """``name -> (y, mask or None)`` at episode-relative ``frames`` of ``episodes`` (N,): the
+    current frames of the chunks. Raises ``KeyError`` naming the dataset when it has no
+    ground truth (only synthetic datasets carry ``sim_*``)."""
+    keys = [key for key, _, _ in LABELS.values()]
+    missing = [k for k in keys if k not in store.keys]
+    if missing:
+        raise KeyError(
+            f"{store.path}: no ground-truth labels {missing} (only synthetic datasets, made by "
+            "experiments.make_synthetic, carry them): probes need them"
+        )
+    cols: dict[str, list] = {k: [None] * len(episodes) for k in keys}
+    for ep in np.unique(episodes):
+        rows = np.flatnonzero(episodes == ep)
+        got = store.take(int(ep), frames[rows], keys)
+        for k in keys:
+            for r, v in zip(rows, got[k], strict=True):
+                cols[k][r] = v
+    out = {}
+    for name, (key, kind, _) in LABELS.items():
+        y = np.stack(cols[key])
+        if kind == "classification":
+            out[name] = (y.astype(np.int64).reshape(len(y)), None)
+        elif name == "contact_center":  # -1 = that pad has no contact: not scored there
+            mask = np.repeat((y >= 0).all(axis=-1, keepdims=True), y.shape[-1], axis=-1)
+            out[name] = (y.reshape(len(y), -1), mask.reshape(len(y), -1))
+        else:
+            out[name] = (y.reshape(len(y), -1), None)
+    return out
+
+
+def encode_chunks(model, loader, max_chunks: int | None, desc: str, progress: bool) -> dict:
+    """Features ``(N, D)`` and where each chunk's current frame is (``episode``, ``frame``)
+    for up to ``max_chunks`` chunks of ``loader`` (padding rows of the val loader dropped)."""
+    graphdef, state = nnx.split(model)
+
+    @jax.jit
+    def encode(state, history, frame_indices):
+        return nnx.merge(graphdef, state).encode_tactile(history, frame_indices=frame_indices)
+
+    feats, eps, frames, n = [], [], [], 0
+    bar = tqdm(total=max_chunks, desc=desc, unit="chunk", disable=not progress)
+    it = iter(loader)
+    try:
+        for batch in it:
+            keep = np.asarray(batch.get("valid", np.ones(len(batch["episode"]), bool)), bool)
+            f = np.asarray(encode(state, batch[TACTILE_HISTORY], batch[FRAME_INDICES]))
+            feats.append(f[keep])
+            eps.append(np.asarray(batch["episode"])[keep])
+            frames.append(np.asarray(batch[FRAME_INDICES])[keep, CURRENT])
+            n += int(keep.sum())
+            bar.update(int(keep.sum()))
+            if max_chunks is not None and n >= max_chunks:
+                break
+    finally:
+        bar.close()
+        if hasattr(it, "close"):
+            it.close()
+    cut = slice(0, max_chunks)
+    return {
+        "features": np.concatenate(feats)[cut],
+        "episode": np.concatenate(eps)[cut],
+        "frame": np.concatenate(frames)[cut],
+    }
+
+
+def _encoder(cfg: ProbeConfig) -> tuple[Any, DataConfig, PipelineConfig, dict[str, Any]]:
+    """The frozen encoder, the data and pipeline to probe on, and what to record about it."""
+    if cfg.encoder != "random" and not Path(cfg.encoder).is_dir():
+        raise FileNotFoundError(f"encoder {cfg.encoder!r} is neither 'random' nor a run directory")
+    if cfg.encoder == "random":
+        pre = PretrainConfig(model=cfg.model)
+        pre.trainer.seed = cfg.seed
+        model = build_model(pre, vae_weights=False)
+        pipe = replace(
+            cfg.pipeline, resolution=cfg.model.resolution, rgb_resolution=cfg.model.rgb_resolution
+        )
+        return model, cfg.data, pipe, {"method": "random", "model": cfg.model.name}
+    model, _, run_cfg = load_run(cfg.encoder, cfg.step or None)
+    data = cfg.data if cfg.data.path else run_cfg.data
+    pipe = replace(
+        run_cfg.pipeline,
+        resolution=run_cfg.model.resolution,
+        rgb_resolution=run_cfg.model.rgb_resolution,
+    )
+    about = {"method": run_cfg.method, "model": run_cfg.model.name}
+    return model, data, pipe, dict(about, ablation=run_cfg.ablation.name)
+
+
+def run_probe(cfg: ProbeConfig) -> dict[str, Any]:
+    """Encode, fit every probe of :data:`LABELS`, write ``probe.json`` and ``probe.md``;
+    returns what ``probe.json`` holds."""
+    model, data, pipe, about = _encoder(cfg)
+    path = Path(resolve_dataset(data, progress=cfg.progress)).resolve()
+    source = ChunkSource(path, pipe, cfg.seed)
+    if not source.has_split("val"):
+        raise ValueError(f"{path}: no validation episodes to score the probes on")
+    train = encode_chunks(
+        model,
+        source.loader("train", cfg.batch_size),
+        min(cfg.train_chunks, source.info("train")["samples_per_epoch"]),
+        "probe: train chunks",
+        cfg.progress,
+    )
+    val = encode_chunks(
+        model, source.loader("val", cfg.batch_size), None, "probe: val chunks", cfg.progress
+    )
+    y_train = probe_labels(source.store, train["episode"], train["frame"])
+    y_val = probe_labels(source.store, val["episode"], val["frame"])
+    results = {}
+    for name, (_, kind, unit) in LABELS.items():
+        (yt, mt), (yv, mv) = y_train[name], y_val[name]
+        res = fit_probe(train["features"], yt, train["episode"], val["features"], yv, kind, mt, mv)
+        results[name] = dict(res, unit=unit) if unit else res
+    out = {
+        "encoder": cfg.encoder,
+        **about,
+        "step": cfg.step or None,
+        "data_path": str(path),
+        "feature_dim": int(train["features"].shape[1]),
+        "train_chunks": len(train["features"]),
+        "val_chunks": len(val["features"]),
+        "labels": results,
+        "config": json.loads(json.dumps(asdict(cfg), default=str)),
+    }
+    out_dir = Path(cfg.out or _default_out(cfg))
+    out_dir.mkdir(parents=True, exist_ok=True)
+    (out_dir / "probe.json").write_text(json.dumps(out, indent=2))
+    (out_dir / "probe.md").write_text(probe_table({about["method"]: out}))
+    out["out"] = str(out_dir)
+    return out
+
+
+def _default_out(cfg: ProbeConfig) -> Path:
+    if cfg.encoder == "random":
+        return Path("runs") / f"probe_random_{cfg.model.name}_s{cfg.seed}"
+    return Path(cfg.encoder) / "probe"
+
+
+def _cell(res: dict[str, Any]) -> str:
+    if res["kind"] == "regression":
+        return f"{res['rmse']:.4g} (mean {res['rmse_train_mean']:.4g}, R2 {res['r2']:.2f})"
+    return f"{res['accuracy']:.3f} / {res['f1']:.3f} (chance {res['chance_accuracy']:.3f})"
+
+
+def probe_table(results: dict[str, dict[str, Any]]) -> str:
+    """A markdown table, one row per encoder (``name -> probe.json``), one column per label:
+    RMSE (train-mean RMSE, R^2) for regressions, accuracy / F1 (chance accuracy) otherwise."""
+    head = "| encoder | " + " | ".join(LABELS) + " |"
+    lines = [head, "|" + "---|" * (len(LABELS) + 1)]
+    for name, res in results.items():
+        cells = [_cell(res["labels"][label]) for label in LABELS]
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    units = ", ".join(f"{k} in {u}" for k, (_, kind, u) in LABELS.items() if u)
+    return "\n".join(lines) + f"\n\nRMSE ({units}); classification: accuracy / F1.\n"
