@@ -4,8 +4,9 @@
 # its ablation preset (configs/ablation/) and trainer.seed; runs go to DIR/runs/<ablation>_seed<N>.
 # Finished runs are not rerun, interrupted ones resume. Writes DIR/results.csv, DIR/table.md
 # and DIR/table.png. baselines=[byol] trains the BYOL baseline per seed too (DIR/runs/byol_seed<N>);
-# probes=true probes every run's encoder and a random-init TPP per seed (DIR/runs/random_seed<N>)
-# and writes DIR/probe_results.csv and DIR/probe_table.md.
+# probes=true probes every run's encoder and, per seed, the floors: a random-init TPP and the raw
+# current frame (DIR/runs/random_seed<N>, pixels_seed<N>), and writes DIR/probe_results.csv and
+# DIR/probe_table.md.
 defaults:
   - sweep_schema
   - data: synthetic

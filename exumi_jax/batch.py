@@ -1,4 +1,5 @@
-"""The TPP batch contract: keys, frame counts and the action width, in one place.
+"""The batch contracts: TPP's keys, frame counts and the action width, and the policy's
+observation and action keys (at the end), in one place.
 
 The data pipeline (:mod:`exumi_jax.data.pipeline`) makes these samples, the model
 (:class:`exumi_jax.models.tpp.TPP`, ``TPP.batch_keys``) reads them, and the training step
@@ -31,6 +32,13 @@ __all__ = [
     "RGB",
     "FRAME_INDICES",
     "TPP_KEYS",
+    "OBS_HORIZON",
+    "ACTION_HORIZON",
+    "OBS_RGB",
+    "OBS_PROPRIO",
+    "OBS_TACTILE",
+    "ACTION",
+    "POLICY_KEYS",
 ]
 
 HISTORY_FRAMES = 4
@@ -45,3 +53,15 @@ ACTIONS = "actions"
 RGB = "rgb"
 FRAME_INDICES = "frame_indices"
 TPP_KEYS = (TACTILE_HISTORY, TACTILE_FUTURE, ACTIONS, RGB, FRAME_INDICES)
+
+# ---------------------------------------------------------------- the policy batch
+# (exumi_jax.models.policy): observation steps and the action chunk, as in Diffusion Policy / UMI
+OBS_HORIZON = 2  # observation steps, the last = the current one
+ACTION_HORIZON = 16  # actions predicted per chunk
+OBS_RGB = "obs_rgb"  # (B, OBS_HORIZON, H, W, 3) float32 in [0, 1]
+OBS_PROPRIO = (
+    "obs_proprio"  # (B, OBS_HORIZON, 10) relative TCP pose (pos + rot6d) + width, normalized
+)
+OBS_TACTILE = "obs_tactile"  # (B, OBS_HORIZON, HISTORY_FRAMES, h, w, 3) float32 in [0, 1]
+ACTION = "action"  # (B, ACTION_HORIZON, ACTION_DIM) relative TCP pose + width, normalized
+POLICY_KEYS = (OBS_RGB, OBS_PROPRIO, OBS_TACTILE, ACTION)

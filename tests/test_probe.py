@@ -56,6 +56,10 @@ def test_a_random_label_scores_chance():
     res = fit_probe(x, y, g, xv, yv, "classification")
     assert abs(res["chance_accuracy"] - 0.7) < 0.03 and res["chance_f1"] == 0.0
     assert abs(res["accuracy"] - res["chance_accuracy"]) < 0.03  # nothing to find
+    assert res["informative"] and res["val_classes"] == [0, 1]
+    # validation rows of one class: any constant prediction is right, the score says nothing
+    one = fit_probe(x, y, g, xv, np.zeros(2000, bool), "classification")
+    assert not one["informative"] and one["chance_accuracy"] == 1.0
     r = fit_probe(x, rng.normal(size=1000), g, xv, rng.normal(size=2000), "regression")
     assert r["r2"] < 0.01 and r["rmse"] > 0.99 * r["rmse_train_mean"]
     with pytest.raises(ValueError, match="kind"):
@@ -111,4 +115,4 @@ def test_probe_command_and_its_errors(tiny_dataset, tmp_path):
             assert 0.0 <= r["accuracy"] <= 1.0 and 0.0 <= r["chance_accuracy"] <= 1.0
     bad = subprocess.run(base + [f"encoder={tmp_path / 'nope'}"], cwd=tmp_path, env=env,
                          capture_output=True, text=True, timeout=600)  # fmt: skip
-    assert bad.returncode == 1 and "neither 'random' nor a run directory" in bad.stderr
+    assert bad.returncode == 1 and "neither 'random', 'pixels' nor a run directory" in bad.stderr

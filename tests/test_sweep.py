@@ -97,14 +97,14 @@ def test_sweep_trains_each_run_once_and_writes_the_table(tmp_path, data):
     )
     probes = run_probes(more)
     assert [(p["encoder"], p["method"]) for p in probes] == [
-        ("full", "tpp"), ("byol", "byol"), ("random", "random")
+        ("full", "tpp"), ("byol", "byol"), ("random", "random"), ("pixels", "pixels")
     ]  # fmt: skip
     assert (
         probes[1]["feature_dim"] == 12 and probes[0]["feature_dim"] == TINY_MODEL["fusion"]["width"]
     )
     assert len({p["val_chunks"] for p in probes}) == 1  # the same validation chunks for all
     table = write_probe_results(probes, more.out)["probe_table"].read_text()
-    assert all(f"| {name} |" in table for name in ("full", "byol", "random"))
+    assert all(f"| {name} |" in table for name in ("full", "byol", "random", "pixels"))
     assert "*train mean / majority class*" in table
     assert run_probes(more, probe=lambda cfg: pytest.fail(f"probed {cfg.encoder} again")) == probes
 

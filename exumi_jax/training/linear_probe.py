@@ -14,7 +14,9 @@ targets). A ``mask`` (same shape as ``y``) restricts each column to its valid ro
 contact centre where there is contact). Classification (the label an integer class) predicts
 the argmax of a ridge fit to one-hot targets and reports ``accuracy`` and ``f1`` (the positive
 class's for two classes, macro over the training classes otherwise) beside ``chance_accuracy``
-and ``chance_f1``: those of always predicting the training set's most frequent class.
+and ``chance_f1``: those of always predicting the training set's most frequent class. When the
+validation rows hold one class only, ``informative`` is False: a constant prediction is then
+right everywhere and no score can tell encoders apart.
 """
 
 from __future__ import annotations
@@ -111,10 +113,14 @@ def _classification(x_train, y_train, groups, x_val, y_val) -> dict[str, Any]:
     classes, counts = np.unique(y_train, return_counts=True)
     majority = classes[np.argmax(counts)]
     chance = np.full(len(y_val), majority)
+    val_classes = np.unique(y_val)
     out = {
         "chance_accuracy": float(np.mean(chance == y_val)),
         "chance_f1": _f1_score(chance, y_val, classes),
         "classes": [int(c) for c in classes],
+        "val_classes": [int(c) for c in val_classes],
+        # one class in the validation rows: always saying it is right, so the score says nothing
+        "informative": bool(len(val_classes) > 1),
     }
     if len(classes) < 2:  # one class only: the probe can only say that class
         pred, lam = chance, None

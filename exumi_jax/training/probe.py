@@ -2,10 +2,13 @@
 
     python -m experiments.probe encoder=runs/pretrain_tpp_tiny_full     # or a BYOL run
     python -m experiments.probe encoder=random model=tiny               # the random-init floor
+    python -m experiments.probe encoder=pixels model=tiny               # the raw-pixel floor
 
 The encoder (a pretraining run's EMA weights through :func:`~exumi_jax.training.model.load_run`,
-or ``random``: a freshly initialised TPP of ``model.*``, the floor a pretrained encoder must
-beat) maps each chunk's tactile history to ``encode_tactile(history) -> (B, D)``, without
+``random``: a freshly initialised TPP of ``model.*``, the floor a pretrained encoder must
+beat, or ``pixels``: the current frame itself, area-downsampled to ``PIXEL_SIDE`` x
+``PIXEL_SIDE`` x 3, the floor that asks whether an encoder adds anything to a linear map of the
+image) maps each chunk's tactile history to ``encode_tactile(history) -> (B, D)``, without
 actions (a policy has none for the future). Linear probes (:mod:`linear_probe`) fit the
 synthetic ground truth of the *current* frame (the last history frame) on chunks of the
 training episodes and are scored on the fixed validation chunks of the held-out episodes:
@@ -54,13 +57,30 @@ LABELS = {
 }
 
 
+FLOORS = ("random", "pixels")  # encoders that are not a run: the floors a run must beat
+PIXEL_SIDE = 8
+
+
+class PixelFeatures(nnx.Module):
+    """The ``pixels`` floor: ``encode_tactile(history) -> (B, PIXEL_SIDE**2 * 3)``, the current
+    frame (the last of the history) area-averaged to ``PIXEL_SIDE`` x ``PIXEL_SIDE``."""
+
+    def encode_tactile(self, tactile_history, actions=None, frame_indices=None):
+        frame = tactile_history[:, -1]
+        b, h, w, c = frame.shape
+        side = PIXEL_SIDE
+        small = jax.image.resize(frame, (b, side, side, c), "linear", antialias=True)
+        return small.reshape(b, side * side * c)
+
+
 @dataclass
 class ProbeConfig:
-    """``configs/probe.yaml``. ``encoder``: a pretraining run directory or ``random``;
-    ``out``: where ``probe.json`` goes (default ``RUN_DIR/probe``, or
-    ``runs/probe_random_<model>_s<seed>``); ``step``: the run's checkpoint (0 = newest).
+    """``configs/probe.yaml``. ``encoder``: a pretraining run directory, ``random`` or
+    ``pixels``; ``out``: where ``probe.json`` goes (default ``RUN_DIR/probe``, or
+    ``runs/probe_<random|pixels>_<model>_s<seed>``); ``step``: the run's checkpoint (0 = newest).
     ``data.*`` / ``pipeline.*``: the dataset and chunking; with a run and ``data.path`` left
-    empty, the run's own. ``model.*``: the architecture of ``encoder=random``. ``seed``: the
+    empty, the run's own. ``model.*``: the architecture of ``encoder=random`` (and the
+    resolution of ``pixels``). ``seed``: the
     random init and the training chunks drawn; ``train_chunks`` of them are fit on."""
 
     encoder: str = "???"
@@ -76,7 +96,7 @@ class ProbeConfig:
 
     def __post_init__(self) -> None:
         if not self.encoder:
-            raise ValueError("encoder must be a pretraining run directory or 'random'")
+            raise ValueError("encoder must be a pretraining run directory, 'random' or 'pixels'")
         for key in ("train_chunks", "batch_size"):
             if getattr(self, key) < 1:
                 raise ValueError(f"{key} must be >= 1, got {getattr(self, key)}")
@@ -152,16 +172,20 @@ def encode_chunks(model, loader, max_chunks: int | None, desc: str, progress: bo
 
 def _encoder(cfg: ProbeConfig) -> tuple[Any, DataConfig, PipelineConfig, dict[str, Any]]:
     """The frozen encoder, the data and pipeline to probe on, and what to record about it."""
-    if cfg.encoder != "random" and not Path(cfg.encoder).is_dir():
-        raise FileNotFoundError(f"encoder {cfg.encoder!r} is neither 'random' nor a run directory")
-    if cfg.encoder == "random":
-        pre = PretrainConfig(model=cfg.model)
-        pre.trainer.seed = cfg.seed
-        model = build_model(pre, vae_weights=False)
+    if cfg.encoder in FLOORS:
         pipe = replace(
             cfg.pipeline, resolution=cfg.model.resolution, rgb_resolution=cfg.model.rgb_resolution
         )
-        return model, cfg.data, pipe, {"method": "random", "model": cfg.model.name}
+        about = {"method": cfg.encoder, "model": cfg.model.name}
+        if cfg.encoder == "pixels":
+            return PixelFeatures(), cfg.data, pipe, about
+        pre = PretrainConfig(model=cfg.model)
+        pre.trainer.seed = cfg.seed
+        return build_model(pre, vae_weights=False), cfg.data, pipe, about
+    if not Path(cfg.encoder).is_dir():
+        raise FileNotFoundError(
+            f"encoder {cfg.encoder!r} is neither 'random', 'pixels' nor a run directory"
+        )
     model, _, run_cfg = load_run(cfg.encoder, cfg.step or None)
     data = cfg.data if cfg.data.path else run_cfg.data
     pipe = replace(
@@ -218,12 +242,14 @@ def run_probe(cfg: ProbeConfig) -> dict[str, Any]:
 
 
 def _default_out(cfg: ProbeConfig) -> Path:
-    if cfg.encoder == "random":
-        return Path("runs") / f"probe_random_{cfg.model.name}_s{cfg.seed}"
+    if cfg.encoder in FLOORS:
+        return Path("runs") / f"probe_{cfg.encoder}_{cfg.model.name}_s{cfg.seed}"
     return Path(cfg.encoder) / "probe"
 
 
 def _cell(res: dict[str, Any]) -> str:
+    if res["kind"] == "classification" and not res.get("informative", True):
+        return f"n/a: one class in val ({res['accuracy']:.3f})"
     if res["kind"] == "regression":
         return f"{res['rmse']:.4g} (mean {res['rmse_train_mean']:.4g}, R2 {res['r2']:.2f})"
     return f"{res['accuracy']:.3f} / {res['f1']:.3f} (chance {res['chance_accuracy']:.3f})"

@@ -148,7 +148,9 @@ def ema_update(ema: Any, params: Any, decay: float, step: jax.Array | int | None
     so that a short run's EMA is not dominated by the initial weights."""
     if step is not None:
         decay = jnp.minimum(decay, (1.0 + step) / (10.0 + step))
-    return jax.tree.map(lambda e, p: decay * e + (1.0 - decay) * p, ema, params)
+    # e + (1 - d) (p - e), not d e + (1 - d) p: the same average, but exactly e where p == e,
+    # so a frozen parameter's EMA stays bit-identical to it (d e + (1 - d) e may round)
+    return jax.tree.map(lambda e, p: e + (1.0 - decay) * (p - e), ema, params)
 
 
 def step_key(state: dict) -> jax.Array:

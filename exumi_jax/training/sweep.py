@@ -8,8 +8,8 @@ after another through :func:`exumi_jax.training.pretrain.run`, and the paper's M
 ``baselines=[byol]`` also trains the BYOL baseline (``method=byol``) for every seed with the same
 data and budget, in ``out/runs/byol_seed<seed>``; it predicts no frames, so it has no row in the
 MSE table, only in the probe table. ``probes=true`` probes every run's encoder
-(:mod:`exumi_jax.training.probe`) and, per seed, a randomly initialised TPP of ``model.*`` (the
-floor), on the same data, training chunks and validation chunks; a probe already written for a
+(:mod:`exumi_jax.training.probe`) and, per seed, the floors (a randomly initialised TPP of
+``model.*``, and the raw current frame: ``pixels``), on the same data, training chunks and validation chunks; a probe already written for a
 run's final step is not redone.
 
 Each (ablation, seed) trains in ``out/runs/<ablation>_seed<seed>``; ``wall_s`` is the time
@@ -233,19 +233,19 @@ def _check_same_baselines(rows: list[dict[str, Any]]) -> None:
 
 
 def run_probes(cfg: SweepConfig, probe=None) -> list[dict[str, Any]]:
-    """Probe every run of the sweep (trained by :func:`run_sweep`) and a random-init TPP per
-    seed; returns one row per (encoder, seed) with its ``probe.json`` (see
+    """Probe every run of the sweep (trained by :func:`run_sweep`) and, per seed, the floors: a
+    random-init TPP and the raw current frame (``pixels``); returns one row per (encoder, seed) with its ``probe.json`` (see
     :mod:`exumi_jax.training.probe`). ``probe``: the probing function, for tests."""
-    from exumi_jax.training.probe import ProbeConfig, run_probe
+    from exumi_jax.training.probe import FLOORS, ProbeConfig, run_probe
 
     probe = probe or run_probe
     out = []
-    names = [*cfg.ablations, *cfg.baselines, "random"]
+    names = [*cfg.ablations, *cfg.baselines, "random", "pixels"]
     for name in names:
         for seed in cfg.seeds:
             run_dir = run_dir_of(cfg, name, seed)
             result_path = run_dir / "probe" / "probe.json"
-            step = None if name == "random" else (last_eval(run_dir) or {}).get("step")
+            step = None if name in FLOORS else (last_eval(run_dir) or {}).get("step")
             if result_path.is_file():
                 result = json.loads(result_path.read_text())
                 if result.get("trained_steps") == step:
@@ -253,7 +253,7 @@ def run_probes(cfg: SweepConfig, probe=None) -> list[dict[str, Any]]:
                     continue
             print(f"probe {name} seed {seed}", flush=True)
             pcfg = ProbeConfig(
-                encoder="random" if name == "random" else str(run_dir),
+                encoder=name if name in FLOORS else str(run_dir),
                 out=str(run_dir / "probe"),
                 data=cfg.data,
                 model=cfg.model,

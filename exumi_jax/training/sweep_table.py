@@ -176,10 +176,19 @@ def probe_markdown(results: list[dict[str, Any]]) -> str:
     head = [
         f"{label} ({'RMSE' if kinds[label] == 'regression' else 'accuracy'})" for label in labels
     ]
+    # a class label whose validation rows hold one class cannot tell encoders apart
+    blind = {
+        label for label in labels
+        if kinds[label] == "classification"
+        and not any(r["labels"][label].get("informative", True) for r in results)
+    }  # fmt: skip
     lines = ["| encoder | " + " | ".join(head) + " |", "|---|" + "---|" * len(labels)]
     for name in names:
         row = []
         for label in labels:
+            if label in blind:
+                row.append("n/a (one class in val)")
+                continue
             lower = PROBE_METRICS[kinds[label]][0][1]
             values = [cells[n][label][0] for n in names]
             best = min(values) if lower else max(values)
@@ -198,8 +207,10 @@ def probe_markdown(results: list[dict[str, Any]]) -> str:
         f"Linear probes of the frozen encoders on the synthetic ground truth of the current "
         f"frame: fit on {results[0]['train_chunks']} training chunks, scored on the same "
         f"{results[0]['val_chunks']} validation chunks of held-out episodes; mean +- std over "
-        f"seeds {seeds}. Best per column in bold (lowest RMSE, highest accuracy).",
-    ]
+        f"seeds {seeds}. Best per column in bold (lowest RMSE, highest accuracy)."
+        + (f" n/a: the validation chunks hold one class of {', '.join(sorted(blind))} only."
+           if blind else ""),
+    ]  # fmt: skip
     return "\n".join(lines) + "\n"
 
 
