@@ -2,9 +2,9 @@
 config values checked at binding.
 
 One short run (checkpoints at steps 2 and 4 of 8, metrics rows 1-4) is made once; each test
-works on a copy. Compiled programs go to a persistent XLA cache for this module only (a fresh
-directory, or ``$EXUMI_TEST_XLA_CACHE`` to reuse one across sessions), so the later runs build
-the model and the train step from it (seconds instead of a minute).
+works on a copy. Compiled programs go to a persistent XLA cache (``$EXUMI_TEST_XLA_CACHE`` to
+reuse one across sessions, else the suite's, which the other test files fill too), so the later
+runs build the model and the train step from it (seconds instead of a minute).
 """
 
 import json
@@ -46,7 +46,11 @@ def xla_cache(tmp_path_factory):
     from jax._src import compilation_cache
 
     old = {k: getattr(jax.config, k) for k in CACHE_OPTIONS}
-    where = os.environ.get("EXUMI_TEST_XLA_CACHE") or str(tmp_path_factory.mktemp("xla"))
+    where = (
+        os.environ.get("EXUMI_TEST_XLA_CACHE")
+        or os.environ.get("JAX_COMPILATION_CACHE_DIR")  # the suite's (conftest.py): shared
+        or str(tmp_path_factory.mktemp("xla"))
+    )
     new = dict(CACHE_OPTIONS, jax_compilation_cache_dir=where)
     for k, v in new.items():
         jax.config.update(k, v)
