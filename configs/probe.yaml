@@ -1,10 +1,11 @@
-# python -m experiments.probe encoder=RUN_DIR|random [out=DIR] [data.path=P] [key=value ...]
+# python -m experiments.probe encoder=RUN_DIR|random|pixels [out=DIR] [data.path=P] [key=value ...]
 # Schema: exumi_jax/training/probe.py::ProbeConfig (unknown keys are errors). Linear probes of a
 # frozen tactile encoder on the synthetic ground truth of the current frame (forces, contact
 # centre, slip, object), fit on training chunks, scored on the fixed validation chunks of the
-# held-out episodes. encoder=random: a randomly initialised TPP of model.* (the floor). With a
-# run and data.path empty, the run's own dataset and pipeline are used. Writes DIR/probe.json
-# and DIR/probe.md (default DIR: RUN_DIR/probe, or runs/probe_random_<model>_s<seed>).
+# held-out episodes. The floors: encoder=random, a randomly initialised TPP of model.*, and
+# encoder=pixels, the current frame at 8 x 8. With a run and data.path empty, the run's own
+# dataset and pipeline are used. Writes DIR/probe.json and DIR/probe.md (default DIR:
+# RUN_DIR/probe, or runs/probe_<random|pixels>_<model>_s<seed>).
 defaults:
   - probe_schema
   - data: synthetic

@@ -2,6 +2,7 @@
 
     python -m experiments.probe encoder=runs/pretrain_tpp_tiny_full      # TPP (or a BYOL run)
     python -m experiments.probe encoder=random model=tiny                # the random-init floor
+    python -m experiments.probe encoder=pixels model=tiny                # the raw-pixel floor
 
 Writes ``probe.json`` (one entry per label) and ``probe.md``; see exumi_jax/training/probe.py.
 """

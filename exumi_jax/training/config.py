@@ -6,7 +6,7 @@ anything is written: a bad value is one :class:`~exumi_jax.cli.ConfigError` line
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
 from typing import ClassVar
 
 from exumi_jax.data.pipeline import PipelineConfig
@@ -15,7 +15,14 @@ from exumi_jax.models.tpp import TPPArchitecture, TPPConfig
 from exumi_jax.sim.default_dataset import DataConfig
 from exumi_jax.training.state import OptimConfig
 
-__all__ = ["ModelConfig", "AblationConfig", "TrainerConfig", "PretrainConfig", "tpp_config"]
+__all__ = [
+    "ModelConfig",
+    "AblationConfig",
+    "TrainerConfig",
+    "PretrainConfig",
+    "tpp_config",
+    "model_pipeline",
+]
 
 WANDB_MODES = ("offline", "online", "disabled")
 METHODS = ("tpp", "byol")
@@ -226,6 +233,13 @@ class PretrainConfig:
                 "but trainer.train_vae is false: set one of them off"
             )
         _raise(p)
+
+
+def model_pipeline(cfg: PretrainConfig) -> PipelineConfig:
+    """``cfg.pipeline`` with the image sides the model takes (``model.resolution``,
+    ``model.rgb_resolution``): the chunks a run of ``cfg`` trains and is evaluated on."""
+    m = cfg.model
+    return replace(cfg.pipeline, resolution=m.resolution, rgb_resolution=m.rgb_resolution)
 
 
 def tpp_config(cfg: PretrainConfig) -> TPPConfig:

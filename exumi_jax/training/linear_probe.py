@@ -69,7 +69,7 @@ def _choose_lambda(x, y, groups, k=4) -> float:
 def _fit_predict(x_train, y_train, groups, x_val) -> tuple[np.ndarray, float]:
     lam = _choose_lambda(x_train, y_train, groups)
     xs, xv = _standardise(x_train, x_val)
-    (w, b), = ridge_fit(xs, y_train, (lam,))  # fmt: skip
+    [(w, b)] = ridge_fit(xs, y_train, (lam,))
     return xv @ w + b, lam
 
 

@@ -31,7 +31,14 @@ from exumi_jax.training.config import PretrainConfig, tpp_config
 from exumi_jax.training.state import init_state, make_optimizer
 from exumi_jax.training.step import ModelBinder
 
-__all__ = ["build_model", "frozen", "load_vae_params", "model_with_params", "load_run"]
+__all__ = [
+    "build_model",
+    "frozen",
+    "load_vae_params",
+    "model_with_params",
+    "checkpoint_step",
+    "load_run",
+]
 
 # keys that runs of earlier versions saved and this version no longer has
 REMOVED_KEYS = (("pipeline", "value_range"),)  # images are always [0, 1] into the models
@@ -90,6 +97,20 @@ def model_with_params(
     return ModelBinder(graphdef, template, rest)(jax.device_get(params))
 
 
+def checkpoint_step(run_dir: str | Path, step: int | None = None) -> int:
+    """``step`` (None = the newest) if ``run_dir`` has a checkpoint there; otherwise
+    ``FileNotFoundError`` naming what is missing."""
+    ckpt_dir = Path(run_dir).resolve() / "checkpoints"
+    steps = sorted(ocp.utils.checkpoint_steps(ckpt_dir)) if ckpt_dir.is_dir() else []
+    if not steps:
+        raise FileNotFoundError(f"{run_dir}: no checkpoint under {ckpt_dir}")
+    if step is None:
+        return steps[-1]
+    if step not in steps:
+        raise FileNotFoundError(f"{run_dir}: no checkpoint at step {step} (have {steps})")
+    return step
+
+
 def load_run(
     run_dir: str | Path, step: int | None = None
 ) -> tuple[TPP | BYOL, ActionNormalizer, PretrainConfig]:
@@ -100,13 +121,7 @@ def load_run(
     version no longer knows is an error naming it). Raises ``FileNotFoundError`` when
     ``run_dir`` has no checkpoint (or not ``step``)."""
     ckpt_dir = Path(run_dir).resolve() / "checkpoints"
-    steps = sorted(ocp.utils.checkpoint_steps(ckpt_dir)) if ckpt_dir.is_dir() else []
-    if not steps:
-        raise FileNotFoundError(f"{run_dir}: no checkpoint under {ckpt_dir}")
-    if step is None:
-        step = steps[-1]
-    elif step not in steps:
-        raise FileNotFoundError(f"{run_dir}: no checkpoint at step {step} (have {steps})")
+    step = checkpoint_step(run_dir, step)
     manager = ocp.CheckpointManager(ckpt_dir, options=ocp.CheckpointManagerOptions(create=False))
     try:
         meta = manager.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]

@@ -22,7 +22,7 @@ from __future__ import annotations
 import json
 import logging
 import time
-from dataclasses import asdict, replace
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
@@ -35,7 +35,7 @@ from exumi_jax.batch import TPP_KEYS
 from exumi_jax.data.pipeline import ChunkSource
 from exumi_jax.sim.default_dataset import resolve_dataset
 from exumi_jax.training.checkpoint import Checkpointer
-from exumi_jax.training.config import PretrainConfig
+from exumi_jax.training.config import PretrainConfig, model_pipeline
 from exumi_jax.training.logger import MetricsLogger, save_panel
 from exumi_jax.training.memory import release_host_memory
 from exumi_jax.training.methods import get_method
@@ -76,8 +76,9 @@ def run(
     stop_at: int | None = None,
     return_state: bool = False,
 ) -> dict[str, Any]:
-    """Train (or resume) the model of ``cfg.method``; returns the last train and eval metrics and the checkpoint dir
-    (and, with ``return_state``, the final train state under ``"state"``).
+    """Train (or resume) the model of ``cfg.method``; returns the last train and eval metrics
+    and the checkpoint dir (and, with ``return_state``, the final train state under
+    ``"state"``).
 
     ``stop_at`` ends this invocation early at that step (with a checkpoint), as a preemption
     would; the schedule still targets ``trainer.max_steps``. Raises
@@ -144,9 +145,7 @@ def _train(
     data_path = Path(resolve_dataset(cfg.data, progress=progress)).resolve()
     if saved is not None and saved[2]:  # e.g. where the default (data.path "") resolved to
         check_resume(run_dir, saved[0], {}, {}, force, saved[2], str(data_path))
-    pipe = replace(
-        cfg.pipeline, resolution=cfg.model.resolution, rgb_resolution=cfg.model.rgb_resolution
-    )
+    pipe = model_pipeline(cfg)
     source = ChunkSource(data_path, pipe, tr.seed)  # opened once; each split indexed once
     info = source.info("train")
     loader = source.loader("train", tr.batch_size, tr.num_workers)

@@ -29,7 +29,7 @@ nothing. Results go to ``out/probe.json`` (one entry per label) and ``out/probe.
 from __future__ import annotations
 
 import json
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -41,9 +41,9 @@ from tqdm import tqdm
 from exumi_jax.batch import CURRENT, FRAME_INDICES, TACTILE_HISTORY
 from exumi_jax.data.pipeline import ChunkSource, PipelineConfig
 from exumi_jax.sim.default_dataset import DataConfig, resolve_dataset
-from exumi_jax.training.config import ModelConfig, PretrainConfig
+from exumi_jax.training.config import ModelConfig, PretrainConfig, TrainerConfig, model_pipeline
 from exumi_jax.training.linear_probe import fit_probe
-from exumi_jax.training.model import build_model, load_run
+from exumi_jax.training.model import build_model, checkpoint_step, load_run
 
 __all__ = ["ProbeConfig", "LABELS", "probe_labels", "encode_chunks", "run_probe", "probe_table"]
 
@@ -67,8 +67,7 @@ class PixelFeatures(nnx.Module):
 
     def encode_tactile(self, tactile_history, actions=None, frame_indices=None):
         frame = tactile_history[:, -1]
-        b, h, w, c = frame.shape
-        side = PIXEL_SIDE
+        b, c, side = frame.shape[0], frame.shape[-1], PIXEL_SIDE
         small = jax.image.resize(frame, (b, side, side, c), "linear", antialias=True)
         return small.reshape(b, side * side * c)
 
@@ -77,7 +76,8 @@ class PixelFeatures(nnx.Module):
 class ProbeConfig:
     """``configs/probe.yaml``. ``encoder``: a pretraining run directory, ``random`` or
     ``pixels``; ``out``: where ``probe.json`` goes (default ``RUN_DIR/probe``, or
-    ``runs/probe_<random|pixels>_<model>_s<seed>``); ``step``: the run's checkpoint (0 = newest).
+    ``runs/probe_<random|pixels>_<model>_s<seed>``); ``step``: the run's checkpoint (0 = newest;
+    ``probe.json`` records the step probed).
     ``data.*`` / ``pipeline.*``: the dataset and chunking; with a run and ``data.path`` left
     empty, the run's own. ``model.*``: the architecture of ``encoder=random`` (and the
     resolution of ``pixels``). ``seed``: the
@@ -171,30 +171,24 @@ def encode_chunks(model, loader, max_chunks: int | None, desc: str, progress: bo
 
 
 def _encoder(cfg: ProbeConfig) -> tuple[Any, DataConfig, PipelineConfig, dict[str, Any]]:
-    """The frozen encoder, the data and pipeline to probe on, and what to record about it."""
+    """The frozen encoder, the data and pipeline to probe on, and what to record about it
+    (``step``: the checkpoint probed; None for the floors)."""
     if cfg.encoder in FLOORS:
-        pipe = replace(
-            cfg.pipeline, resolution=cfg.model.resolution, rgb_resolution=cfg.model.rgb_resolution
+        pre = PretrainConfig(
+            model=cfg.model, pipeline=cfg.pipeline, trainer=TrainerConfig(seed=cfg.seed)
         )
-        about = {"method": cfg.encoder, "model": cfg.model.name}
-        if cfg.encoder == "pixels":
-            return PixelFeatures(), cfg.data, pipe, about
-        pre = PretrainConfig(model=cfg.model)
-        pre.trainer.seed = cfg.seed
-        return build_model(pre, vae_weights=False), cfg.data, pipe, about
+        about = {"method": cfg.encoder, "model": cfg.model.name, "step": None}
+        model = PixelFeatures() if cfg.encoder == "pixels" else build_model(pre, vae_weights=False)
+        return model, cfg.data, model_pipeline(pre), about
     if not Path(cfg.encoder).is_dir():
         raise FileNotFoundError(
             f"encoder {cfg.encoder!r} is neither 'random', 'pixels' nor a run directory"
         )
-    model, _, run_cfg = load_run(cfg.encoder, cfg.step or None)
+    step = checkpoint_step(cfg.encoder, cfg.step or None)
+    model, _, run_cfg = load_run(cfg.encoder, step)
     data = cfg.data if cfg.data.path else run_cfg.data
-    pipe = replace(
-        run_cfg.pipeline,
-        resolution=run_cfg.model.resolution,
-        rgb_resolution=run_cfg.model.rgb_resolution,
-    )
-    about = {"method": run_cfg.method, "model": run_cfg.model.name}
-    return model, data, pipe, dict(about, ablation=run_cfg.ablation.name)
+    about = {"method": run_cfg.method, "model": run_cfg.model.name, "step": step}
+    return model, data, model_pipeline(run_cfg), dict(about, ablation=run_cfg.ablation.name)
 
 
 def run_probe(cfg: ProbeConfig) -> dict[str, Any]:
@@ -225,7 +219,6 @@ def run_probe(cfg: ProbeConfig) -> dict[str, Any]:
     out = {
         "encoder": cfg.encoder,
         **about,
-        "step": cfg.step or None,
         "data_path": str(path),
         "feature_dim": int(train["features"].shape[1]),
         "train_chunks": len(train["features"]),
@@ -234,10 +227,10 @@ def run_probe(cfg: ProbeConfig) -> dict[str, Any]:
         "config": json.loads(json.dumps(asdict(cfg), default=str)),
     }
     out_dir = Path(cfg.out or _default_out(cfg))
+    out["out"] = str(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "probe.json").write_text(json.dumps(out, indent=2))
     (out_dir / "probe.md").write_text(probe_table({about["method"]: out}))
-    out["out"] = str(out_dir)
     return out
 
 

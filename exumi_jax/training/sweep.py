@@ -233,14 +233,15 @@ def _check_same_baselines(rows: list[dict[str, Any]]) -> None:
 
 
 def run_probes(cfg: SweepConfig, probe=None) -> list[dict[str, Any]]:
-    """Probe every run of the sweep (trained by :func:`run_sweep`) and, per seed, the floors: a
-    random-init TPP and the raw current frame (``pixels``); returns one row per (encoder, seed) with its ``probe.json`` (see
-    :mod:`exumi_jax.training.probe`). ``probe``: the probing function, for tests."""
+    """Probe every run of the sweep (trained by :func:`run_sweep`) and, per seed, the floors (a
+    random-init TPP and the raw current frame, ``pixels``); returns one row per (encoder, seed)
+    with its ``probe.json`` (see :mod:`exumi_jax.training.probe`). A run whose ``probe.json``
+    is of its last eval step is not probed again. ``probe``: the probing function, for tests."""
     from exumi_jax.training.probe import FLOORS, ProbeConfig, run_probe
 
     probe = probe or run_probe
     out = []
-    names = [*cfg.ablations, *cfg.baselines, "random", "pixels"]
+    names = [*cfg.ablations, *cfg.baselines, *FLOORS]
     for name in names:
         for seed in cfg.seeds:
             run_dir = run_dir_of(cfg, name, seed)
@@ -248,7 +249,7 @@ def run_probes(cfg: SweepConfig, probe=None) -> list[dict[str, Any]]:
             step = None if name in FLOORS else (last_eval(run_dir) or {}).get("step")
             if result_path.is_file():
                 result = json.loads(result_path.read_text())
-                if result.get("trained_steps") == step:
+                if result.get("step") == step:
                     out.append(_probe_row(name, seed, result))
                     continue
             print(f"probe {name} seed {seed}", flush=True)
@@ -262,9 +263,7 @@ def run_probes(cfg: SweepConfig, probe=None) -> list[dict[str, Any]]:
                 train_chunks=cfg.probe_train_chunks,
                 progress=cfg.progress,
             )
-            result = dict(probe(pcfg), trained_steps=step)
-            result_path.write_text(json.dumps(result, indent=2))
-            out.append(_probe_row(name, seed, result))
+            out.append(_probe_row(name, seed, probe(pcfg)))
     return out
 
 

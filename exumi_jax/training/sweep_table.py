@@ -154,7 +154,7 @@ def probe_rows(results: list[dict[str, Any]]) -> list[dict[str, Any]]:
         for label, m in res["labels"].items():
             for key in PROBE_METRICS[m["kind"]][1]:
                 row[f"{label}_{key}"] = m[key]
-        rows.append(dict(row, trained_steps=res.get("trained_steps"), run_dir=res.get("out")))
+        rows.append(dict(row, trained_steps=res.get("step"), run_dir=res.get("out")))
     return rows
 
 
