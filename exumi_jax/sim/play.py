@@ -24,7 +24,7 @@ import numpy as np
 from exumi_jax.sim.scene import PAD_HALF, SceneObject, object_rotation
 from exumi_jax.sim.sensor_model import Contact, ContactState
 
-__all__ = ["FrameState", "PlaySimulator", "tcp_rotation"]
+__all__ = ["FrameState", "PlaySimulator", "pad_contact", "tcp_rotation"]
 
 GRAVITY = 9.81
 SLIP_SPEED = 0.01  # m/s an object creeps in the grip while the load exceeds friction
@@ -412,22 +412,41 @@ class PlaySimulator:
     def _contact(
         self, depth_m: float, r: np.ndarray, side: int, load: np.ndarray, torque: float
     ) -> Contact | None:
-        """Pad contact; ``side`` +1 for the left pad (image u = TCP z), -1 for the mirrored right."""
-        if depth_m <= 0:
-            return None
-        obj = self.obj
-        gel_mm = depth_m * 1e3 * (1.0 - obj.compliance)
-        angle = obj.sensor_angle + self.rel_angle
-        if side < 0:
-            angle = np.pi - angle
-        return Contact(
-            shape=obj.kind,
-            center_mm=(side * r[2] * 1e3, r[1] * 1e3),
-            penetration_mm=float(min(gel_mm, 2.0)),
-            radius_mm=obj.radius_mm,
-            angle_rad=float(angle),
-            compliance=obj.compliance,
-            tangential_n=(float(side * load[2]), float(load[1])),
-            torque_nmm=float(torque),
-            texture_period_mm=obj.texture_period_mm,
-        )
+        return pad_contact(self.obj, depth_m, r, side, load, torque, self.rel_angle)
+
+
+def pad_contact(
+    obj: SceneObject,
+    depth_m: float,
+    r: np.ndarray,
+    side: int,
+    load: np.ndarray,
+    torque: float = 0.0,
+    rel_angle: float = 0.0,
+) -> Contact | None:
+    """The :class:`Contact` ``obj`` makes on one pad, or None when it does not touch it.
+
+    Args:
+      depth_m: how far the object's surface reaches past the undeformed pad, m (<= 0: none).
+      r: ``(3,)`` object centre in the TCP frame, m.
+      side: +1 for the left pad (image u = TCP z), -1 for the mirrored right pad.
+      load: ``(3,)`` tangential load the object puts on this pad, TCP frame, N.
+      torque: about the pad normal, N mm. rel_angle: extra in-plane rotation, rad.
+    """
+    if depth_m <= 0:
+        return None
+    gel_mm = depth_m * 1e3 * (1.0 - obj.compliance)
+    angle = obj.sensor_angle + rel_angle
+    if side < 0:
+        angle = np.pi - angle
+    return Contact(
+        shape=obj.kind,
+        center_mm=(side * r[2] * 1e3, r[1] * 1e3),
+        penetration_mm=float(min(gel_mm, 2.0)),
+        radius_mm=obj.radius_mm,
+        angle_rad=float(angle),
+        compliance=obj.compliance,
+        tangential_n=(float(side * load[2]), float(load[1])),
+        torque_nmm=float(torque),
+        texture_period_mm=obj.texture_period_mm,
+    )

@@ -182,8 +182,14 @@ class WristCamera:
         obj_pos: np.ndarray,
         obj_rot: np.ndarray,
         rng: np.random.Generator,
+        extras: tuple = (),
+        draw_obj: bool = True,
     ) -> np.ndarray:
-        """RGB uint8 ``(H, W, 3)`` for TCP pose ``(tcp_pos (3,), tcp_rot (3, 3))`` in the world."""
+        """RGB uint8 ``(H, W, 3)`` for TCP pose ``(tcp_pos (3,), tcp_rot (3, 3))`` in the world.
+
+        ``extras``: further ``(SceneObject, pos (3,), rot (3, 3))`` drawn before ``obj``, in
+        order (a task's fixtures: drawer, plate, cup); ``draw_obj=False`` leaves ``obj`` out
+        (an object the fingers hide)."""
         r_wc = tcp_rot  # camera axes = TCP axes
         t_wc = tcp_pos + tcp_rot @ CAMERA_IN_TCP
         r_cw = r_wc.T
@@ -203,7 +209,10 @@ class WristCamera:
         behind = a * self.u + b * self.v + c >= -1e-6
         if behind.any():
             img[behind] = self.wall.astype(np.uint8)
-        self._draw_object(img, obj, obj_pos, obj_rot, r_cw, t_cw)
+        for other, pos, rot in extras:
+            self._draw_object(img, other, pos, rot, r_cw, t_cw)
+        if draw_obj:
+            self._draw_object(img, obj, obj_pos, obj_rot, r_cw, t_cw)
         self._draw_fingers(img, width)
         noisy = img.astype(np.float32) + rng.standard_normal(
             img.shape, dtype=np.float32

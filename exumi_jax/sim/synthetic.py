@@ -34,7 +34,7 @@ from exumi_jax.data.replace import staged_output
 from exumi_jax.data.store import create_dataset
 from exumi_jax.sim.play import PlaySimulator
 from exumi_jax.sim.scene import OBJECT_KINDS, WristCamera, sample_object
-from exumi_jax.sim.sensor_model import SensorModel
+from exumi_jax.sim.sensor_model import Contact, ContactState, SensorModel
 
 __all__ = [
     "SyntheticConfig",
@@ -125,6 +125,20 @@ class EpisodeRenderer:
         share = tactile.active_share(gray, model.reference(), self.cfg.pixel_threshold)
         return share > self.cfg.share_threshold
 
+    def tactile(
+        self, contacts: tuple[Contact | None, Contact | None], rng: np.random.Generator
+    ) -> tuple[np.ndarray, tuple[ContactState, ContactState], tuple[bool, bool]]:
+        """Both pads for ``(left, right)`` contacts: ``tactile_combined`` ``(R, R, 3)`` uint8,
+        the two contact states and whether each pad is active."""
+        reps, states, active = [], [], []
+        for model, contact in ((self.left, contacts[0]), (self.right, contacts[1])):
+            gray, state = model.render(contact, rng)
+            reps.append(tactile.representation(gray, model.reference(), self.cfg.tactile_scale))
+            states.append(state)
+            active.append(self.active(gray, model))
+        res = self.cfg.resolution
+        return tactile.combine(reps[0], reps[1], (res, res)), tuple(states), tuple(active)
+
     def episode(self, index: int) -> dict[str, np.ndarray]:
         """Episode ``index`` (deterministic for ``(seed, index)``), schema keys + ``sim_*``."""
         cfg = self.cfg
@@ -150,16 +164,10 @@ class EpisodeRenderer:
             )
         }
         for fs in sim.run():
-            reps, states = [], []
-            for model, contact in ((self.left, fs.contacts[0]), (self.right, fs.contacts[1])):
-                gray, state = model.render(contact, render_rng)
-                reps.append(tactile.representation(gray, model.reference(), cfg.tactile_scale))
-                states.append(state)
-                out["active"].append(self.active(gray, model))
+            combined, states, active = self.tactile(fs.contacts, render_rng)
             sim.feedback(*states)
-            out["tactile_combined"].append(
-                tactile.combine(reps[0], reps[1], (cfg.resolution, cfg.resolution))
-            )
+            out["active"].extend(active)
+            out["tactile_combined"].append(combined)
             out["camera0_rgb"].append(
                 cam.render(
                     fs.tcp_pos, fs.tcp_rot, fs.width, obj, fs.obj_pos, fs.obj_rot, render_rng

@@ -14,15 +14,14 @@ from typing import Any
 
 import numpy as np
 
+from exumi_jax.data import tactile
+
 __all__ = ["MetricsLogger", "tactile_to_rgb", "save_panel"]
 
 
 def tactile_to_rgb(img: np.ndarray) -> np.ndarray:
     """3-channel tactile ``(..., H, W, 3)`` in [0, 1] -> RGB: R = darker, G = brighter."""
-    out = np.zeros_like(img)
-    out[..., 0] = img[..., 2]
-    out[..., 1] = img[..., 1]
-    return np.clip(out, 0, 1)
+    return np.clip(tactile.display_rgb(img), 0, 1)
 
 
 def save_panel(

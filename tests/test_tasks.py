@@ -1,0 +1,95 @@
+"""The simulated tactile tasks: experts succeed, the random floor fails, touch carries the hidden
+condition that the camera does not, and resets are deterministic."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from exumi_jax.sim.tasks import TASKS, TaskConfig, make_expert, make_task
+from exumi_jax.sim.tasks.base import decode_action, encode_action
+from exumi_jax.sim.tasks.rollout import RandomController, episode_arrays, rollout, save_gif
+
+SEEDS = range(20)
+
+
+@pytest.fixture(scope="module", params=sorted(TASKS))
+def env(request):
+    return make_task(request.param, TaskConfig(tactile_resolution=32, rgb_resolution=32))
+
+
+def _rate(env, controller) -> float:
+    return float(np.mean([rollout(env, controller, s)[0].success for s in SEEDS]))
+
+
+def test_expert_succeeds_and_random_floor_fails(env):
+    expert = _rate(env, make_expert(env))
+    random = _rate(env, RandomController(env))
+    assert expert >= 0.9, f"{env.name}: expert {expert:.0%} of {len(SEEDS)} seeds"
+    assert random <= 0.2, f"{env.name}: random {random:.0%}"
+
+
+def test_blind_expert_fails_where_touch_matters(env):
+    # the same script without the hidden condition: what touch is worth on this task
+    blind = _rate(env, make_expert(env, blind=True))
+    assert blind <= 0.6, f"{env.name}: the blind expert already succeeds {blind:.0%}"
+
+
+def _gap(a: dict, b: dict, key: str) -> float:
+    return float(np.abs(a[key].astype(np.float64) - b[key].astype(np.float64)).mean())
+
+
+def test_touch_sees_the_hidden_condition_and_the_camera_does_not(env):
+    """Reset into each of the two hidden conditions (same seed, so the same noise draws), then
+    take the first expert action of the first condition in both: on the pads the conditions
+    differ far beyond sensor noise, on the camera by less than its noise."""
+    (_, first), (_, second) = env.conditions.items()
+    env.reset(7, **first)
+    action = make_expert(env)(None)
+    obs = {}
+    for name, cond in env.conditions.items():
+        at_reset = env.reset(7, **cond)
+        obs[name] = (at_reset, env.step(action)[0])
+    env.reset(7, **first)
+    env.noise = np.random.default_rng(123)  # the same scene with other noise: the noise level
+    noise = _gap(obs[next(iter(env.conditions))][0], env._observe(), "camera0_rgb")
+    (a0, a1), (b0, b1) = obs.values()
+    tactile = max(_gap(a0, b0, "tactile_combined"), _gap(a1, b1, "tactile_combined"))
+    rgb = max(_gap(a0, b0, "camera0_rgb"), _gap(a1, b1, "camera0_rgb"))
+    assert tactile > 5 * noise, (env.name, tactile, noise)
+    assert rgb < noise, (env.name, rgb, noise)
+
+
+def test_reset_is_deterministic_and_episodes_record(env, tmp_path):
+    a = env.reset(3)
+    b = env.reset(3)
+    for k in a:
+        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+    assert not np.array_equal(env.reset(4)["camera0_rgb"], a["camera0_rgb"])
+    outcome, frames = rollout(env, make_expert(env), 3, record=True)
+    assert len(frames) == outcome.steps + 1
+    ep = episode_arrays(frames)
+    assert ep["camera0_rgb"].shape == (len(frames), 32, 32, 3)
+    assert ep["tactile_combined"].dtype == np.uint8
+    # consecutive recorded poses are the actions the expert took (the TCP tracks its targets)
+    rerun, _ = rollout(env, make_expert(env), 3)
+    assert rerun.to_dict() == outcome.to_dict()
+    assert save_gif(frames[:3], tmp_path / "a.gif").stat().st_size > 0
+
+
+def test_step_errors_are_clear():
+    env = make_task("peg_in_hole")
+    with pytest.raises(RuntimeError, match="reset"):
+        env.step(np.zeros(10))
+    env.reset(0)
+    with pytest.raises(ValueError, match=r"\(10,\)"):
+        env.step(np.zeros(9))
+    with pytest.raises(ValueError, match="hidden condition"):
+        env.reset(0, load="heavy")
+    with pytest.raises(ValueError, match="unknown task"):
+        make_task("open_bottle")
+    pos, rot, width = decode_action(encode_action(env.tcp_pos, env.tcp_rot, env.width))
+    np.testing.assert_allclose(rot, env.tcp_rot, atol=1e-6)
+    obs, done, info = env.step(env.current_action())  # holding still changes nothing
+    np.testing.assert_allclose(obs["robot0_eef_pos"], env.tcp_pos, atol=1e-6)
+    assert not done and info["steps"] == 1
