@@ -308,7 +308,11 @@ class RunDirLock:
 # keys no resume check looks at: where the run lives and how it reports
 IGNORED = ("run_dir", "wandb", "distributed", "resume")
 # changes that never fit the saved state (parameter shapes, optimizer tree, inputs)
-STRUCTURAL = ("method", "model", "ablation", "byol", "trainer.train_vae")
+STRUCTURAL = (
+    "method", "model", "ablation", "byol", "trainer.train_vae",
+    # a policy run (exumi_jax/training/policy_train.py)
+    "task", "tactile", "policy", "encoder_checkpoint",
+)  # fmt: skip
 # ... except these: memory/compute choices and the initialisation (the restore overwrites it)
 STRUCTURAL_EXCEPT = (
     "model.vae_weights",
@@ -317,7 +321,8 @@ STRUCTURAL_EXCEPT = (
     "model.diffusion.remat",
 )
 # changes that fit the state but make it another experiment: need resume=force
-DATA = ("data", "pipeline", "data_path", "trainer.seed", "trainer.batch_size")
+DATA = ("data", "pipeline", "data_path", "trainer.seed", "trainer.batch_size", "demos", "max_demos",
+        "env")  # fmt: skip
 
 
 def _under(key: str, prefixes: Iterable[str]) -> bool:

@@ -1,0 +1,14 @@
+# python -m experiments.eval_policy task=T policy=expert|expert_blind|random|RUN_DIR [episodes=50] [out=DIR]
+# Schema: experiments/eval_policy.py::EvalPolicyConfig (unknown keys are errors); env.* is
+# exumi_jax/sim/tasks/base.py::TaskConfig (tactile_resolution, rgb_resolution, control_hz, ...).
+defaults:
+  - eval_policy_schema
+  - override hydra/job_logging: stdout
+  - _self_
+
+hydra:
+  run:
+    dir: .
+  output_subdir: null
+  job:
+    chdir: false

@@ -1,0 +1,282 @@
+"""Diffusion-policy training on a task's demonstrations, through the one training loop.
+
+    run(PolicyTrainConfig(task="peg_in_hole", tactile="tpp", encoder_checkpoint=RUN_DIR))
+
+``tactile``: ``none`` (vision + proprioception), ``direct`` (a tactile CNN trained end to end),
+``tpp`` / ``byol`` (the frozen encoder of a pretraining run, ``encoder_checkpoint``, through
+:func:`~exumi_jax.training.model.load_run` and its ``encode_tactile``; its parameters are outside
+the optimizer). The demonstrations (``demos``; empty = ``data/demos_<task>.zarr``, collected
+with the scripted expert when missing) fix the renderer's resolutions, and so the policy's
+image size; an encoder of another tactile resolution is refused.
+
+Every checkpoint records the config, the demonstration store, the action and proprioception
+statistics, the task's environment config and the encoder's own pretraining config (so
+:func:`load_policy` rebuilds the model without the encoder's run dir). Eval rows:
+``val/loss`` (the DDPM loss on the validation episodes, fixed keys), ``val/action_mse`` (DDIM
+chunks vs the demonstrated ones, normalized units) beside ``val/action_mse_mean_chunk`` (the
+train split's mean chunk: the no-learning baseline).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import orbax.checkpoint as ocp
+from flax import nnx
+
+from exumi_jax.batch import ACTION
+from exumi_jax.cli import to_dataclass
+from exumi_jax.data.policy_samples import PolicyDataConfig, PolicySource
+from exumi_jax.data.stats import ActionNormalizer
+from exumi_jax.models.policy import DiffusionPolicy, PolicyConfig
+from exumi_jax.sim.tasks import TASKS, TaskConfig
+from exumi_jax.sim.tasks.demos import collect_demos
+from exumi_jax.training import loop
+from exumi_jax.training.config import PretrainConfig, TrainerConfig
+from exumi_jax.training.model import build_model, checkpoint_step, frozen, load_run
+from exumi_jax.training.state import init_state, make_optimizer
+from exumi_jax.training.step import ModelBinder
+
+__all__ = ["PolicyTrainConfig", "run", "load_policy", "LoadedPolicy", "TACTILE"]
+
+TACTILE = ("none", "direct", "byol", "tpp")
+
+
+def _policy_trainer() -> TrainerConfig:
+    return TrainerConfig(lr=3e-4, warmup_steps=100, max_steps=2000, weight_decay=1e-4,
+                         batch_size=32, eval_every=500, checkpoint_every=500, log_every=50,
+                         ema_decay=0.99, eval_batches=8)  # fmt: skip
+
+
+@dataclass
+class PolicyTrainConfig:
+    """``configs/train_policy.yaml``; see the module docstring. ``demos_episodes``: how many
+    demonstrations to collect when ``demos`` does not exist (``env`` sets their renderer);
+    ``max_demos``: train on the first N episodes of the store only (0 = all; the few-demos
+    setting). ``run_dir`` empty = ``runs/policy_<task>_<tactile>``."""
+
+    task: str = "???"
+    tactile: str = "none"
+    encoder_checkpoint: str = ""
+    demos: str = ""
+    demos_episodes: int = 150
+    max_demos: int = 0
+    env: TaskConfig = field(default_factory=TaskConfig)
+    policy: PolicyConfig = field(default_factory=PolicyConfig)
+    data: PolicyDataConfig = field(default_factory=PolicyDataConfig)
+    trainer: TrainerConfig = field(default_factory=_policy_trainer)
+    run_dir: str = ""
+    wandb: str = "offline"
+    distributed: bool = False
+    resume: str = "auto"
+
+    def __post_init__(self) -> None:
+        p = []
+        if self.task not in TASKS:
+            p.append(f"task must be one of {sorted(TASKS)}, got {self.task!r}")
+        if self.tactile not in TACTILE:
+            p.append(f"tactile must be one of {TACTILE}, got {self.tactile!r}")
+        if (self.tactile in ("tpp", "byol")) != bool(self.encoder_checkpoint):
+            p.append(
+                "tactile=tpp|byol needs encoder_checkpoint=RUN_DIR (a pretraining run) and the "
+                f"others take none; got tactile={self.tactile!r}, "
+                f"encoder_checkpoint={self.encoder_checkpoint!r}"
+            )
+        if self.policy.tactile != "none":
+            p.append("policy.tactile is set from tactile=...; leave it at none")
+        if self.max_demos < 0 or self.demos_episodes < 1:
+            p.append("max_demos must be >= 0 and demos_episodes >= 1")
+        if self.resume not in ("auto", "force"):
+            p.append(f"resume must be auto or force, got {self.resume!r}")
+        if p:
+            raise ValueError("; ".join(p))
+        self.demos = self.demos or f"data/demos_{self.task}.zarr"
+        self.run_dir = self.run_dir or f"runs/policy_{self.task}_{self.tactile}"
+
+
+# ------------------------------------------------------------------------------ the model
+def _encoder(run_dir: str, method: str, resolution: int) -> tuple[nnx.Module, dict, int]:
+    """``(frozen encoder, its pretraining config, its checkpoint step)`` of a pretraining run."""
+    model, _, cfg = load_run(run_dir)
+    if cfg.method != method:
+        raise ValueError(f"tactile={method} but {run_dir} is a method={cfg.method} run")
+    if cfg.model.resolution != resolution:
+        raise ValueError(
+            f"{run_dir} encodes {cfg.model.resolution} px tactile frames, the demonstrations "
+            f"have {resolution} px: collect them with env.tactile_resolution={cfg.model.resolution}"
+        )
+    return model, loop.jsonable(asdict(cfg)), checkpoint_step(run_dir)
+
+
+def _feature_dim(encoder: nnx.Module, resolution: int) -> int:
+    x = jax.ShapeDtypeStruct((1, 4, resolution, resolution, 3), jnp.float32)
+    return int(jax.eval_shape(lambda h: encoder.encode_tactile(h), x).shape[-1])
+
+
+def policy_config(cfg: PolicyTrainConfig, image_size: int, tactile_dim: int) -> PolicyConfig:
+    mode = {"none": "none", "direct": "direct"}.get(cfg.tactile, "frozen")
+    return replace(cfg.policy, image_size=image_size, tactile=mode,
+                   tactile_dim=tactile_dim if mode == "frozen" else 0)  # fmt: skip
+
+
+def build_policy(pcfg: PolicyConfig, encoder: nnx.Module | None, seed: int) -> DiffusionPolicy:
+    return DiffusionPolicy(pcfg, encoder, rngs=nnx.Rngs(seed))
+
+
+# ------------------------------------------------------------------------------ evaluation
+def _evaluator(bind: ModelBinder, mean_chunk: np.ndarray):
+    @jax.jit
+    def stats(params, batch, key):
+        model = bind(params)
+        k1, k2 = jax.random.split(key)
+        loss, _ = model.loss(batch, k1)
+        pred = model.predict_action(batch, k2, temperature=0.0)
+        err = jnp.mean(jnp.square(pred - batch[ACTION]), axis=(1, 2))
+        base = jnp.mean(jnp.square(mean_chunk[None] - batch[ACTION]), axis=(1, 2))
+        return loss, err, base
+
+    def evaluate(params, batches, key, max_batches):
+        rows = {"val/loss": [], "val/action_mse": [], "val/action_mse_mean_chunk": []}
+        weights = []
+        for b, (host, batch) in enumerate(batches):
+            if max_batches is not None and b >= max_batches:
+                break
+            loss, err, base = jax.device_get(stats(params, batch, jax.random.fold_in(key, b)))
+            valid = np.asarray(host["valid"], bool)
+            rows["val/loss"].append(float(loss) * valid.sum())
+            rows["val/action_mse"].append(float(err[valid].sum()))
+            rows["val/action_mse_mean_chunk"].append(float(base[valid].sum()))
+            weights.append(int(valid.sum()))
+        n = max(sum(weights), 1)
+        return {k: sum(v) / n for k, v in rows.items()}, None
+
+    return evaluate
+
+
+# ------------------------------------------------------------------------------ the job
+def _demos(cfg: PolicyTrainConfig, progress: bool) -> Path:
+    path = Path(cfg.demos)
+    if not path.exists():
+        print(f"{path} not found: collecting {cfg.demos_episodes} expert demonstrations")
+        collect_demos(cfg.task, path, cfg.demos_episodes, 0, cfg.env, progress=progress)
+    return path.resolve()
+
+
+def run(
+    cfg: PolicyTrainConfig, progress: bool = True, stop_at: int | None = None,
+    return_state: bool = False,
+) -> dict[str, Any]:  # fmt: skip
+    """Train (or resume) a policy; see :func:`exumi_jax.training.loop.train`."""
+    demos = _demos(cfg, progress)
+    source = PolicySource(demos, cfg.data, cfg.trainer.seed, max_episodes=cfg.max_demos)
+    attrs = source.attrs
+    if attrs.get("task") != cfg.task:
+        raise ValueError(f"{demos} holds demonstrations of {attrs.get('task')!r}, not {cfg.task!r}")
+    env_cfg = TaskConfig(**attrs["task_config"])
+    encoder, encoder_cfg, encoder_step = None, None, None
+    tactile_dim = 0
+    if cfg.tactile in ("tpp", "byol"):
+        encoder, encoder_cfg, encoder_step = _encoder(
+            cfg.encoder_checkpoint, cfg.tactile, env_cfg.tactile_resolution
+        )
+        tactile_dim = _feature_dim(encoder, env_cfg.tactile_resolution)
+    pcfg = policy_config(cfg, env_cfg.rgb_resolution, tactile_dim)
+    info = source.info("train")
+    print(
+        f"{demos}: {info['episodes']} train / {len(source.splits['val'])} val episodes, "
+        f"{info['samples_per_epoch']} train steps; tactile={cfg.tactile}"
+    )
+
+    def make_data(n_dev: int) -> loop.Data:
+        tr = cfg.trainer
+        val = None
+        if source.has_split("val"):
+            val = source.loader("val", -(-min(tr.batch_size, 64) // n_dev) * n_dev)
+        return loop.Data(
+            path=str(demos),
+            loader=source.loader("train", tr.batch_size, tr.num_workers),
+            val_loader=val,
+            meta={
+                "action_stats": info["action_stats"],
+                "proprio_stats": info["proprio_stats"],
+                "policy": asdict(pcfg),
+                "env": asdict(env_cfg),
+                "encoder": {
+                    "config": encoder_cfg,
+                    "run_dir": cfg.encoder_checkpoint,
+                    "step": encoder_step,
+                },
+            },  # fmt: skip
+            out={"train_episodes": info["episodes"]},
+        )
+
+    job = loop.Job(
+        label=f"policy {cfg.task} {cfg.tactile}",
+        run_dir=Path(cfg.run_dir),
+        trainer=cfg.trainer,
+        config=loop.jsonable(asdict(cfg)),
+        resume=cfg.resume,
+        wandb=cfg.wandb,
+        make_data=make_data,
+        make_model=lambda: build_policy(pcfg, encoder, cfg.trainer.seed),
+        make_evaluator=lambda bind: _evaluator(bind, jnp.asarray(source.mean_chunk)),
+        distributed=cfg.distributed,
+    )
+    return loop.train(job, progress, stop_at, return_state)
+
+
+# ------------------------------------------------------------------------------ loading
+@dataclass
+class LoadedPolicy:
+    """A trained policy: the model (EMA weights), its statistics and the task it was trained
+    on, with the environment config of its demonstrations."""
+
+    model: DiffusionPolicy
+    action_stats: ActionNormalizer
+    proprio_stats: ActionNormalizer
+    task: str
+    env: TaskConfig
+    config: dict
+    step: int
+
+
+def load_policy(run_dir: str | Path, step: int | None = None) -> LoadedPolicy:
+    """The policy of a ``train_policy`` run at ``step`` (None = its newest checkpoint)."""
+    ckpt_dir = Path(run_dir).resolve() / "checkpoints"
+    step = checkpoint_step(run_dir, step)
+    manager = ocp.CheckpointManager(ckpt_dir, options=ocp.CheckpointManagerOptions(create=False))
+    try:
+        meta = manager.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
+        if "proprio_stats" not in meta:
+            raise ValueError(f"{run_dir} is not a policy run (no proprio statistics)")
+        pcfg = to_dataclass(meta["policy"], PolicyConfig)
+        encoder = None
+        if pcfg.tactile == "frozen":  # its structure; the weights come with the policy's
+            encoder = build_model(to_dataclass(meta["encoder"]["config"], PretrainConfig),
+                                  vae_weights=False)  # fmt: skip
+        model = build_policy(pcfg, encoder, 0)
+        _, template, _ = nnx.split(model, nnx.Param, ...)
+        tr = to_dataclass(meta["config"]["trainer"], TrainerConfig)
+        tx = make_optimizer(tr.optim(), nnx.to_pure_dict(template), frozen(model))
+        abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, init_state(model, tx, 0)[2])
+        state = manager.restore(
+            step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract))
+        )["state"]
+    finally:
+        manager.close()
+    graphdef, template, rest = nnx.split(model, nnx.Param, ...)
+    return LoadedPolicy(
+        model=ModelBinder(graphdef, template, rest)(jax.device_get(state["ema"])),
+        action_stats=ActionNormalizer.from_dict(meta["action_stats"]),
+        proprio_stats=ActionNormalizer.from_dict(meta["proprio_stats"]),
+        task=meta["config"]["task"],
+        env=TaskConfig(**meta["env"]),
+        config=json.loads(json.dumps(meta["config"])),
+        step=step,
+    )
