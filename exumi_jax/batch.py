@@ -63,5 +63,5 @@ OBS_PROPRIO = (
     "obs_proprio"  # (B, OBS_HORIZON, 10) relative TCP pose (pos + rot6d) + width, normalized
 )
 OBS_TACTILE = "obs_tactile"  # (B, OBS_HORIZON, HISTORY_FRAMES, h, w, 3) float32 in [0, 1]
-ACTION = "action"  # (B, ACTION_HORIZON, ACTION_DIM) relative TCP pose + width, normalized
+ACTION = "action"  # (B, ACTION_HORIZON, ACTION_DIM) TCP pose and width relative to now, normalized
 POLICY_KEYS = (OBS_RGB, OBS_PROPRIO, OBS_TACTILE, ACTION)

@@ -17,10 +17,11 @@ ALLOWED = {
     "data": {"geometry", "hw", "batch", "data"},
     "sim": {"geometry", "assets", "hw", "batch", "data", "sim"},
     "models": {"batch", "models"},  # the batch contract imports nothing
-    "training": {"cli", "batch", "data", "models", "training", "sim"},
+    "training": {"cli", "geometry", "batch", "data", "models", "training", "sim"},
 }
-# training reaches sim only through the default-dataset resolver
-TRAINING_SIM = {"exumi_jax.sim.default_dataset"}
+# training reaches sim only through the default-dataset resolver and the tasks' interface
+# (environments, experts, demonstrations, evaluation), never the play world's internals
+TRAINING_SIM = ("exumi_jax.sim.default_dataset", "exumi_jax.sim.tasks")
 
 
 def _imports(path: Path) -> list[tuple[str, int]]:
@@ -57,7 +58,7 @@ def test_every_module_imports_only_downwards():
                 target = ""
             if target not in ALLOWED[part]:
                 problems.append(f"{rel}:{line} imports {module}")
-            elif part == "training" and target == "sim" and module not in TRAINING_SIM:
+            elif part == "training" and target == "sim" and not module.startswith(TRAINING_SIM):
                 problems.append(f"{rel}:{line} imports {module} (only {TRAINING_SIM})")
     assert not problems, "\n".join(problems)
 

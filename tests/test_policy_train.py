@@ -74,9 +74,10 @@ def test_samples_follow_the_umi_convention(demos):
     np.testing.assert_allclose(act[0, :3], want[:3, 3], atol=1e-6)
     np.testing.assert_allclose(act[-1], relative_actions(ep["poses"], ep["width"], 2, n)[-1])
     # relative -> absolute gives back the recorded poses (what the controller executes)
-    absolute = chunk_to_actions(act.astype(np.float64), ep["poses"][2])
+    absolute = chunk_to_actions(act.astype(np.float64), ep["poses"][2], ep["width"][2])
     idx = np.minimum(np.arange(3, 19), n - 1)
     np.testing.assert_allclose(absolute[:, :3], ep["poses"][idx, :3, 3], atol=1e-5)
+    np.testing.assert_allclose(absolute[:, 9], ep["width"][idx], atol=1e-6)
     s = src.sample(0, 0)  # before the start: the first frame repeated
     np.testing.assert_array_equal(s["obs_rgb"][0], s["obs_rgb"][1])
     assert s["obs_tactile"].shape == (2, 4, 16, 16, 3) and s["action"].shape == (16, 10)
@@ -140,5 +141,5 @@ def test_eval_policy_cli_scripted(tmp_path):
     result = json.loads((out / "eval.json").read_text())
     assert result["success_rate"] == 1.0 and result["episodes"] == 3
     assert "success 3/3" in proc.stdout
-    bad = subprocess.run(cmd[:3] + ["policy=nowhere"], capture_output=True, text=True)
+    bad = subprocess.run(cmd[:4] + ["policy=nowhere"], capture_output=True, text=True)
     assert bad.returncode != 0 and "nowhere" in bad.stderr

@@ -8,8 +8,10 @@ A sample is one control step ``t`` of one episode:
 - ``obs_tactile`` ``(To, K, R, R, 3)`` float32 in [0, 1]: for each observation step, its
   ``K = HISTORY_FRAMES`` most recent tactile frames (last = that step), as TPP reads them;
 - ``action`` ``(Ta, 10)``: the poses at ``t+1 .. t+Ta`` relative to the pose at ``t`` plus
-  their widths, normalized with the action statistics (the TCP tracks its targets in the
-  simulator, so the next recorded pose is the action taken);
+  their widths relative to the width at ``t`` (m), normalized with the action statistics (the
+  TCP tracks its targets in the simulator, so the next recorded pose is the action taken). The
+  width is relative too: a grasp holds by a fraction of a millimetre of squeeze, which an
+  absolute width of 12-16 mm would have to hit to 2 %; holding still is 0;
 - ``valid`` (bool): False only on the padding of the last validation batch.
 
 Steps before the episode's start repeat its first frame and steps after its end its last (the
@@ -77,9 +79,9 @@ def _pose10(rel: np.ndarray, width: np.ndarray) -> np.ndarray:
 
 def relative_actions(poses: np.ndarray, widths: np.ndarray, t: int, horizon: int) -> np.ndarray:
     """Un-normalized action chunk ``(horizon, 10)`` at step ``t`` of an episode's poses
-    ``(N, 4, 4)`` and widths ``(N,)``."""
+    ``(N, 4, 4)`` and widths ``(N,)``: poses and widths relative to those at ``t``."""
     idx = np.minimum(np.arange(t + 1, t + 1 + horizon), len(poses) - 1)
-    return _pose10(geometry.relative_pose(poses[t], poses[idx]), widths[idx])
+    return _pose10(geometry.relative_pose(poses[t], poses[idx]), widths[idx] - widths[t])
 
 
 def proprio(poses: np.ndarray, widths: np.ndarray) -> np.ndarray:

@@ -3,8 +3,8 @@
 The observation encoder turns each of the ``obs_horizon`` (2) observation steps into one feature
 vector and concatenates them (the paper's direct feature concatenation):
 
-- wrist RGB through a ViT (patch embedding, learned positions, pre-norm transformer blocks,
-  mean-pooled tokens; trained from scratch);
+- wrist RGB through a ViT (patch embedding, learned positions, pre-norm transformer blocks;
+  read out as the mean token plus spatial-softmax keypoints; trained from scratch);
 - proprioception in the UMI convention: the TCP pose of each observation step relative to the
   current one (position in metres + rot6d) and the gripper width (metres), normalized;
 - touch (``tactile``): ``none``; ``frozen``, a pretrained encoder's ``encode_tactile(history)
@@ -25,7 +25,7 @@ Batch (:data:`exumi_jax.batch.POLICY_KEYS`; images float in [0, 1], the rest nor
 | ``obs_rgb`` | (B, To, H, W, 3) | wrist camera at each observation step |
 | ``obs_proprio`` | (B, To, 10) | TCP pose relative to the current one (pos + rot6d) + width |
 | ``obs_tactile`` | (B, To, 4, h, w, 3) | each observation step's tactile history (last = that step) |
-| ``action`` | (B, Ta, 10) | the action chunk: TCP pose relative to the current one + width |
+| ``action`` | (B, Ta, 10) | the action chunk: TCP pose and width relative to the current ones |
 
 ``loss(batch, key, step=None) -> (loss, metrics)``; ``predict_action(obs, key) -> (B, Ta, 10)``
 (normalized; the caller un-normalizes with the run's action statistics).
@@ -68,12 +68,16 @@ TACTILE_MODES = ("none", "frozen", "direct")
 @dataclass
 class ViTConfig:
     """The wrist-camera backbone: ``patch_size`` px patches, ``width``, ``depth`` blocks of
-    ``heads`` heads."""
+    ``heads`` heads, and a readout of the mean token plus ``keypoints`` spatial-softmax points
+    (the expected patch-grid position of each of ``keypoints`` learned attention maps, as
+    Diffusion Policy's spatial softmax; it keeps *where* things are, which mean pooling
+    blurs)."""
 
     patch_size: int = 8
     width: int = 64
     depth: int = 2
     heads: int = 4
+    keypoints: int = 16  # spatial-softmax readout points (0 = mean pooling only)
 
 
 @dataclass
@@ -104,7 +108,7 @@ class PolicyConfig:
     heads: int = 4
     train_steps: int = 100
     sample_steps: int = 8
-    prediction: str = "eps"
+    prediction: str = "v"  # eps breaks at the first DDIM step: alpha_bar[T-1] ~ 2e-7
     x0_clip: float = 5.0
 
     def __post_init__(self) -> None:
@@ -141,7 +145,7 @@ class PolicyConfig:
 
 class ViT(nnx.Module):
     """``(N, S, S, 3)`` in [0, 1] -> ``(N, width)``: non-overlapping patches, learned positions,
-    pre-norm transformer blocks, a final LayerNorm, mean over the tokens."""
+    pre-norm transformer blocks, a final LayerNorm, then the mean token and the keypoints."""
 
     def __init__(self, cfg: ViTConfig, image_size: int, *, rngs: nnx.Rngs):
         p, w = cfg.patch_size, cfg.width
@@ -151,10 +155,24 @@ class ViT(nnx.Module):
         self.blocks = BlockStack(lambda r: TransformerBlock(w, cfg.heads, rngs=r), cfg.depth,
                                  rngs=rngs)  # fmt: skip
         self.norm = nnx.LayerNorm(w, rngs=rngs)
+        self.keypoints = cfg.keypoints
+        if cfg.keypoints:
+            side = image_size // p
+            g = (jnp.arange(side) + 0.5) / side * 2.0 - 1.0
+            yy, xx = jnp.meshgrid(g, g, indexing="ij")
+            self.grid = nnx.Variable(jnp.stack([xx.ravel(), yy.ravel()], axis=-1))  # (L, 2)
+            self.attend = nnx.Linear(w, cfg.keypoints, rngs=rngs)
+            self.readout = nnx.Linear(w + 2 * cfg.keypoints, w, rngs=rngs)
 
     def __call__(self, x: jax.Array) -> jax.Array:
         tokens = rearrange(self.patch(x * 2.0 - 1.0), "n h w c -> n (h w) c") + self.pos[...]
-        return jnp.mean(self.norm(self.blocks(tokens)), axis=1)
+        h = self.norm(self.blocks(tokens))
+        pooled = jnp.mean(h, axis=1)
+        if not self.keypoints:
+            return pooled
+        attn = jax.nn.softmax(self.attend(h), axis=1)  # (N, L, K) over the patches
+        points = jnp.einsum("nlk,ld->nkd", attn, self.grid[...])  # (N, K, 2) in [-1, 1]
+        return self.readout(jnp.concatenate([pooled, rearrange(points, "n k d -> n (k d)")], -1))
 
 
 class DiTBlock(nnx.Module):

@@ -23,9 +23,9 @@ from exumi_jax.training.policy_train import LoadedPolicy
 __all__ = ["PolicyController", "chunk_to_actions"]
 
 
-def chunk_to_actions(chunk: np.ndarray, current: np.ndarray) -> np.ndarray:
-    """Un-normalized relative chunk ``(Ta, 10)`` and the current pose ``(4, 4)`` -> absolute
-    actions ``(Ta, 10)`` (pos, rot6d, width) for :meth:`TaskEnv.step`."""
+def chunk_to_actions(chunk: np.ndarray, current: np.ndarray, width: float) -> np.ndarray:
+    """Un-normalized relative chunk ``(Ta, 10)``, the current pose ``(4, 4)`` and width (m) ->
+    absolute actions ``(Ta, 10)`` (pos, rot6d, width) for :meth:`TaskEnv.step`."""
     d6 = np.array(chunk[:, 3:9], np.float64)
     a, b = d6[:, :3], d6[:, 3:]
     n1 = np.linalg.norm(a, axis=1)
@@ -41,7 +41,10 @@ def chunk_to_actions(chunk: np.ndarray, current: np.ndarray) -> np.ndarray:
     rel[:, 3, 3] = 1.0
     world = current[None] @ rel
     return np.stack(
-        [encode_action(w[:3, 3], w[:3, :3], float(c[9])) for w, c in zip(world, chunk, strict=True)]
+        [
+            encode_action(w[:3, 3], w[:3, :3], width + float(c[9]))
+            for w, c in zip(world, chunk, strict=True)
+        ]
     )
 
 
@@ -90,4 +93,4 @@ class PolicyController:
         chunk = np.asarray(jax.device_get(self._predict(self._state, batch, sub)))[0]
         chunk = self.policy.action_stats.unnormalize(chunk).astype(np.float64)
         self.plans += 1
-        return chunk_to_actions(chunk, poses[-1])[: self.execute]
+        return chunk_to_actions(chunk, poses[-1], widths[-1])[: self.execute]

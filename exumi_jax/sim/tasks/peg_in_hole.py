@@ -2,18 +2,18 @@
 
 Scene: a plate (a block with its top at ``PLATE_TOP``) with a round hole, and a peg held upright
 between the pads. The peg sits off-centre on the pads by a hidden offset along the pad (TCP y,
-the pads' v axis) of up to +-6 mm; the wrist camera does not draw the held peg (on the gripper
+the pads' v axis) of up to +-8 mm; the wrist camera does not draw the held peg (on the gripper
 the fingers hide it), so the camera sees the same image for every offset, while the peg's
 imprint on the pads moves with it.
 
 Physics: the peg moves rigidly with the grip. Its tip enters the hole only when it is within the
-clearance of the hole's axis; otherwise the plate stops it and it is pushed up in the grip (the
+chamfer (3 mm) of the hole's axis; otherwise the plate stops it and it is pushed up in the grip (the
 pads slip along u: shear and slip on both pads). Inside the hole it is guided: a lateral error
 pushes it along the pads instead. Opening the gripper releases it: inside the hole it stays,
 elsewhere it falls over (failure). Success: the tip 15 mm below the plate's top.
 
 The expert knows the offset and aims the peg, not the TCP, at the hole; ``blind=True`` aims the
-TCP (offset assumed 0) and succeeds only when the offset is inside the clearance.
+TCP (offset assumed 0) and succeeds only when the offset is inside the chamfer.
 """
 
 from __future__ import annotations
@@ -32,9 +32,10 @@ PLATE = np.array([0.06, 0.06, 0.015])  # half extents, m
 PLATE_TOP = 2 * PLATE[2]
 PEG_R, PEG_LEN = 0.005, 0.05  # m
 CLEARANCE = 0.0015  # m, radial play of the peg in the hole
+CHAMFER = 0.003  # m, the chamfered entry guides a tip this close to the axis into the hole
 HOLE_DEPTH = 0.025  # m
 INSERTED = 0.015  # m, success depth of the tip below the plate's top
-MAX_OFFSET = 0.006  # m, hidden offset of the peg along the pads
+MAX_OFFSET = 0.008  # m, hidden offset of the peg along the pads
 GRIP_MM = 0.8
 SPEED = 0.05  # m/s, the expert's moves
 
@@ -96,7 +97,7 @@ class PegInHole(TaskEnv):
             want = self._held_peg_pos(pos, rot)
             lateral = want[:2] - self.hole[:2]
             tip_z = want[2] - PEG_LEN / 2
-            if self.inserted or (tip_z < PLATE_TOP and np.linalg.norm(lateral) <= CLEARANCE):
+            if self.inserted or (tip_z < PLATE_TOP and np.linalg.norm(lateral) <= CHAMFER):
                 if tip_z < PLATE_TOP:
                     self.inserted = True
                 if self.inserted:  # the hole guides it: a lateral error moves it on the pads

@@ -30,8 +30,8 @@ from exumi_jax.sim.tasks.base import TaskEnv, encode_action
 
 __all__ = ["PutBall", "PutBallExpert"]
 
-MU = 0.15  # ball-gel friction of a soft, slippery ball
-CREEP = 0.04  # m/s per unit of tan(theta) - MU, how fast the ball is squeezed out
+MU = 0.12  # ball-gel friction of a soft, slippery ball
+CREEP = 0.06  # m/s per unit of tan(theta) - MU, how fast the ball is squeezed out
 MAX_DZ = 0.010  # m, hidden grasp height offset
 CUP_R, CUP_H = 0.045, 0.06  # m, inner radius and height of the cup
 LIFT = 0.03  # m, how far above the cup's rim the expert carries the ball's bottom
@@ -166,7 +166,7 @@ class PutBallExpert:
             self.phase = "set_down" if off and not self.blind else "lift"
             self.grip_width = env.width
         if self.phase == "set_down":  # until the table holds the ball
-            pos = self._toward(pos - [0.0, 0.0, env.ball_pos[2] - r + 0.002], 2 * SPEED)
+            pos = self._toward(pos - [0.0, 0.0, env.ball_pos[2] - r + 0.002], 3 * SPEED)
             if env.ball_pos[2] <= r + 1e-4:
                 self.phase = "open"
         elif self.phase == "open":

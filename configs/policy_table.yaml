@@ -1,0 +1,24 @@
+# python -m experiments.policy_table out=DIR [tasks=[...]] [tactile=[none,direct,byol,tpp]]
+#   [demos=[150,30]] [episodes=50] [trainer.max_steps=N] [pretrain_trainer.max_steps=N]
+# Schema: exumi_jax/training/policy_table.py::PolicyTableConfig (unknown keys are errors).
+# data / model / pretrain_trainer: the TPP and BYOL pretraining on play data (the groups of
+# experiments.pretrain; model.resolution must equal env.tactile_resolution). policy / trainer:
+# every policy (exumi_jax/training/policy_train.py). Evaluation seeds from 1,000,000 (never a
+# demonstration's). Finished runs and evals are reused; interrupted runs resume.
+defaults:
+  - policy_table_schema
+  - data: synthetic
+  - model: tiny
+  - trainer@pretrain_trainer: default
+  - override hydra/job_logging: stdout
+  - _self_
+
+pretrain_trainer:
+  max_steps: 1000
+
+hydra:
+  run:
+    dir: .
+  output_subdir: null
+  job:
+    chdir: false

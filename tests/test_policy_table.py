@@ -1,0 +1,61 @@
+"""The policy-table launcher end to end at toy sizes: pretraining once, demonstrations, the
+policies, evaluations, the table; a rerun redoes nothing."""
+
+from __future__ import annotations
+
+import csv
+
+from helpers import TINY_MODEL
+
+from exumi_jax.cli import to_dataclass
+from exumi_jax.sim.synthetic import SyntheticConfig, generate_dataset
+from exumi_jax.training.policy_table import PolicyTableConfig, run_table
+
+TINY_POLICY = {
+    "vit": {"patch_size": 8, "width": 16, "depth": 1, "heads": 2, "keypoints": 4},
+    "width": 16, "depth": 1, "heads": 2, "train_steps": 10, "sample_steps": 2,
+    "direct": {"channels": [4, 8], "feature_dim": 8},
+}  # fmt: skip
+STEPS = {"warmup_steps": 1, "eval_batches": 1, "log_every": 1, "checkpoint_every": 2}
+
+
+def test_policy_table_runs_once_and_writes_the_table(tmp_path, monkeypatch):
+    play = tmp_path / "play.zarr"
+    generate_dataset(play, SyntheticConfig(episodes=4, seed=2, resolution=16,
+                                           episode_seconds=2.0), progress=False)  # fmt: skip
+    cfg = to_dataclass(
+        {
+            "out": str(tmp_path / "table"), "tasks": ["peg_in_hole"], "tactile": ["none", "byol"],
+            "demos": [4], "episodes": 2, "data": {"path": str(play)}, "model": TINY_MODEL,
+            "pretrain_trainer": {"max_steps": 2, "batch_size": 4, "eval_every": 2, **STEPS},
+            "env": {"tactile_resolution": 16, "rgb_resolution": 16},
+            "policy": TINY_POLICY,
+            "trainer": {"max_steps": 2, "batch_size": 4, "eval_every": 2, **STEPS},
+            "progress": False,
+        },
+        PolicyTableConfig,
+    )  # fmt: skip
+    rows = run_table(cfg)
+    got = {(r["policy"], r["demos"]) for r in rows}
+    assert got == {("expert", 0), ("expert_blind", 0), ("random", 0), ("none", 4), ("byol", 4)}
+    expert = next(r for r in rows if r["policy"] == "expert")
+    assert expert["success_rate"] == 1.0 and expert["episodes"] == 2
+    for r in rows:
+        assert 0.0 <= r["wilson_lo"] <= r["success_rate"] <= r["wilson_hi"] <= 1.0
+    table = (tmp_path / "table" / "table.md").read_text()
+    assert "vision + touch (BYOL, frozen)" in table and "random floor" in table
+    with open(tmp_path / "table" / "results.csv") as f:
+        assert len(list(csv.DictReader(f))) == len(rows)
+
+    # a rerun trains and evaluates nothing again
+    import exumi_jax.training.policy_train as pt
+
+    def refuse(*a, **k):
+        raise AssertionError("retrained a finished policy")
+
+    monkeypatch.setattr(pt, "run", refuse)
+    import exumi_jax.training.policy_table as tab
+
+    monkeypatch.setattr(tab, "evaluate", refuse)
+    again = run_table(cfg)
+    assert [r["success_rate"] for r in again] == [r["success_rate"] for r in rows]
