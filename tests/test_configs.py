@@ -160,6 +160,8 @@ def test_resolution_check_also_guards_the_model_config():
 
 
 ENTRY_POINTS = sorted(p.stem for p in CONFIGS.glob("*.yaml") if p.stem != "pretrain")
+# mandatory values that are checked against a set of names (any string will do for the others)
+VALID = {"task": "peg_in_hole", "policy": "expert"}
 
 
 @pytest.mark.parametrize("name", ENTRY_POINTS)
@@ -170,11 +172,13 @@ def test_other_entry_point_configs_compose_and_bind(name):
     cls = OmegaConf.get_type(ConfigStore.instance().load(f"{name}_schema.yaml").node)
     with initialize_config_dir(config_dir=str(CONFIGS), version_base="1.3"):
         missing = sorted(OmegaConf.missing_keys(compose(name)))
+        given = {k: VALID.get(k, "x") for k in missing}
         if missing:
             with pytest.raises(ConfigError):
-                to_dataclass(compose(name, overrides=[f"{k}=x" for k in missing[1:]]), cls)
-        built = to_dataclass(compose(name, overrides=[f"{k}=x" for k in missing]), cls)
-    assert isinstance(built, cls) and all(getattr(built, k) == "x" for k in missing)
+                to_dataclass(compose(name, overrides=[f"{k}={given[k]}" for k in missing[1:]]),
+                             cls)  # fmt: skip
+        built = to_dataclass(compose(name, overrides=[f"{k}={v}" for k, v in given.items()]), cls)
+    assert isinstance(built, cls) and all(getattr(built, k) == v for k, v in given.items())
 
 
 def test_ablations_switch_inputs_only():

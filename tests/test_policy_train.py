@@ -124,10 +124,13 @@ def test_policy_trains_resumes_exactly_and_runs_closed_loop(demos, tmp_path):
     assert ctrl.plans == -(-outcome.steps // 8)  # one plan per 8 executed actions
     assert len(frames) == outcome.steps + 1
 
+    # the entry point's path for a run dir (in process: the subprocess path is tested below)
+    from experiments.eval_policy import EvalPolicyConfig
+    from experiments.eval_policy import run as eval_policy
+
     out = tmp_path / "eval"
-    cmd = [sys.executable, "-m", "experiments.eval_policy", "task=peg_in_hole",
-           f"policy={tmp_path / 'a'}", "episodes=2", "gifs=1", f"out={out}", "progress=false"]  # fmt: skip
-    subprocess.run(cmd, check=True, capture_output=True, text=True)
+    eval_policy(EvalPolicyConfig(task="peg_in_hole", policy=str(tmp_path / "a"), episodes=2,
+                                 gifs=1, out=str(out), progress=False))  # fmt: skip
     result = json.loads((out / "eval.json").read_text())
     assert result["episodes"] == 2 and 0.0 <= result["success_rate"] <= 1.0
     assert len(result["outcomes"]) == 2 and len(list((out / "rollouts").glob("*.gif"))) == 1
