@@ -35,11 +35,11 @@ PULL = np.array([0.0, -1.0, 0.0])  # world direction the drawer opens
 OPEN_TO = 0.06  # m, success
 TRAVEL = 0.12  # m, the rails' end
 # (resistance N, damping N s / m): light opens easily at speed, heavy needs a firm slow pull
-LOADS = {"light": (1.0, 10.0), "heavy": (6.0, 150.0)}
+LOADS = {"light": (1.0, 10.0), "heavy": (24.0, 600.0)}
 TRAY = np.array([0.07, 0.05, 0.02])  # half extents, m
 KNOB_HEIGHT = 0.03  # m, above the tray
-LIGHT_GRIP_MM = (0.25, 0.35)  # gel penetration of the starting grip
-FIRM_GRIP_MM = 1.2
+LIGHT_GRIP_MM = (0.5, 0.7)  # gel penetration of the starting grip (holds 11-20 N)
+FIRM_GRIP_MM = 1.5  # holds 54-63 N
 FAST, SLOW = 0.06, 0.02  # m/s, the expert's pull speeds
 
 
