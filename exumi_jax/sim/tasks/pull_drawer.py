@@ -34,6 +34,7 @@ __all__ = ["PullDrawer", "PullDrawerExpert", "LOADS"]
 PULL = np.array([0.0, -1.0, 0.0])  # world direction the drawer opens
 OPEN_TO = 0.06  # m, success
 TRAVEL = 0.12  # m, the rails' end
+PLAY = 0.005  # m, sideways play of the drawer on its rails
 # (resistance N, damping N s / m): light opens easily at speed, heavy needs a firm slow pull
 LOADS = {"light": (1.0, 10.0), "heavy": (24.0, 600.0)}
 TRAY = np.array([0.07, 0.05, 0.02])  # half extents, m
@@ -69,6 +70,7 @@ class PullDrawer(TaskEnv):
         )  # fmt: skip
         self.origin = np.array([rng.uniform(-0.05, 0.05), rng.uniform(-0.05, 0.05), 0.0])
         self.s = 0.0
+        self.play = np.zeros(3)  # the knob's sideways offset from its rails (lateral play), m
         self.slipped = False
         self.lost = False
         self.held = True
@@ -83,7 +85,8 @@ class PullDrawer(TaskEnv):
 
     def _knob_pos(self) -> np.ndarray:
         """Centre of the knob, world, m."""
-        return self.origin + self.s * PULL + np.array([0.0, 0.0, 2 * TRAY[2] + KNOB_HEIGHT / 2])
+        top = np.array([0.0, 0.0, 2 * TRAY[2] + KNOB_HEIGHT / 2])
+        return self.origin + self.s * PULL + self.play + top
 
     def _force(self, v: float) -> float:
         """Force (N, along the pull) the drawer needs to move at ``v`` m/s."""
@@ -94,9 +97,14 @@ class PullDrawer(TaskEnv):
     def _physics(self, pos: np.ndarray, rot: np.ndarray, width: float, dt: float) -> None:
         force = 0.0
         if self.held and dt > 0:
-            knob = self._knob_pos()
-            ds_want = float((pos + rot @ self.r_rel - knob) @ PULL)
-            ds_want = float(np.clip(self.s + ds_want, 0.0, TRAVEL)) - self.s
+            # where a rigid grip would take the knob: along the rails the drawer follows if the
+            # grip holds the force; sideways it follows within its play; up and down the pads
+            # slide along the knob's axis
+            move = pos + rot @ self.r_rel - self._knob_pos()
+            side = move - (move @ PULL) * PULL
+            side[2] = 0.0
+            self.play = np.clip(self.play + side, -PLAY, PLAY)
+            ds_want = float(np.clip(self.s + float(move @ PULL), 0.0, TRAVEL)) - self.s
             need, cap = self._force(ds_want / dt), self.grip_capacity()
             if abs(need) <= cap:
                 ds, force = ds_want, need
@@ -107,8 +115,6 @@ class PullDrawer(TaskEnv):
                 self.slipped = True
             self.s = float(np.clip(self.s + ds, 0.0, TRAVEL))
         r = rot.T @ (self._knob_pos() - pos)
-        if self.held:  # the drawer's lateral play lets the knob follow the grip across the pads
-            r[0] = self.r_rel[0]
         d_l = self.knob.half_width - width / 2 - r[0]
         d_r = self.knob.half_width - width / 2 + r[0]
         on_pads = abs(r[1]) < PAD_HALF[1] and abs(r[2]) < PAD_HALF[0] + KNOB_HEIGHT / 2
