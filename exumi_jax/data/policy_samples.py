@@ -66,7 +66,8 @@ class PolicyDataConfig:
             raise ValueError(f"policy data val_every must be >= 2, got {self.val_every}")
 
 
-def _pose_mats(pos: np.ndarray, rotvec: np.ndarray) -> np.ndarray:
+def pose_mats(pos: np.ndarray, rotvec: np.ndarray) -> np.ndarray:
+    """``pos (N, 3)`` m + axis-angle ``(N, 3)`` -> homogeneous ``(N, 4, 4)``."""
     quat = geometry.rotvec_to_quat(np.asarray(rotvec, np.float64))
     return geometry.pose_to_mat(np.asarray(pos, np.float64), quat)
 
@@ -115,11 +116,6 @@ def observation(
     }
 
 
-def pose_mats(pos: np.ndarray, rotvec: np.ndarray) -> np.ndarray:
-    """``pos (N, 3)`` m + axis-angle ``(N, 3)`` -> homogeneous ``(N, 4, 4)``."""
-    return _pose_mats(pos, rotvec)
-
-
 class PolicySource:
     """The demonstrations of ``path`` in memory, split into train / val episodes.
 
@@ -154,7 +150,7 @@ class PolicySource:
                 {
                     "rgb": ep["camera0_rgb"],
                     "tactile": ep["tactile_combined"],
-                    "poses": _pose_mats(ep["robot0_eef_pos"], ep["robot0_eef_rot_axis_angle"]),
+                    "poses": pose_mats(ep["robot0_eef_pos"], ep["robot0_eef_rot_axis_angle"]),
                     "width": ep["robot0_gripper_width"].reshape(-1).astype(np.float64),
                 }
             )

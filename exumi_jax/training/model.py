@@ -14,6 +14,7 @@ checkpoint (the saved config, the action statistics and the train state), never 
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -32,6 +33,7 @@ from exumi_jax.training.state import init_state, make_optimizer
 from exumi_jax.training.step import ModelBinder
 
 __all__ = [
+    "restore_ema",
     "build_model",
     "frozen",
     "load_vae_params",
@@ -111,6 +113,30 @@ def checkpoint_step(run_dir: str | Path, step: int | None = None) -> int:
     return step
 
 
+def restore_ema(
+    run_dir: str | Path, step: int | None, build: Callable[[dict], tuple[nnx.Module, Any]]
+) -> tuple[nnx.Module, dict, int]:
+    """``(model holding the EMA weights, checkpoint meta, step)`` of any run of the training
+    loop at ``step`` (None = its newest checkpoint). ``build(meta) -> (model, optim config)``
+    makes the model (and the optimizer the state was saved with) from the checkpoint's meta."""
+    ckpt_dir = Path(run_dir).resolve() / "checkpoints"
+    step = checkpoint_step(run_dir, step)
+    manager = ocp.CheckpointManager(ckpt_dir, options=ocp.CheckpointManagerOptions(create=False))
+    try:
+        meta = manager.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
+        model, optim = build(meta)
+        _, template, _ = nnx.split(model, nnx.Param, ...)
+        tx = make_optimizer(optim, nnx.to_pure_dict(template), frozen(model))
+        abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, init_state(model, tx, 0)[2])
+        state = manager.restore(
+            step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract))
+        )["state"]
+    finally:
+        manager.close()
+    graphdef, template, rest = nnx.split(model, nnx.Param, ...)
+    return ModelBinder(graphdef, template, rest)(jax.device_get(state["ema"])), meta, step
+
+
 def load_run(
     run_dir: str | Path, step: int | None = None
 ) -> tuple[TPP | BYOL, ActionNormalizer, PretrainConfig]:
@@ -120,26 +146,14 @@ def load_run(
     The config is the one the run trained with, bound to :class:`PretrainConfig` (a key this
     version no longer knows is an error naming it). Raises ``FileNotFoundError`` when
     ``run_dir`` has no checkpoint (or not ``step``)."""
-    ckpt_dir = Path(run_dir).resolve() / "checkpoints"
-    step = checkpoint_step(run_dir, step)
-    manager = ocp.CheckpointManager(ckpt_dir, options=ocp.CheckpointManagerOptions(create=False))
-    try:
-        meta = manager.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
+    bound = {}
+
+    def build(meta: dict):
         saved = meta["config"]
         for section, key in REMOVED_KEYS:
             saved.get(section, {}).pop(key, None)
-        cfg = to_dataclass(saved, PretrainConfig)
-        model = build_model(cfg, vae_weights=False)
-        _, template, _ = nnx.split(model, nnx.Param, ...)
-        tx = make_optimizer(cfg.trainer.optim(), nnx.to_pure_dict(template), frozen(model))
-        abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, init_state(model, tx, 0)[2])
-        state = manager.restore(
-            step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract))
-        )["state"]
-    finally:
-        manager.close()
-    return (
-        model_with_params(cfg, state["ema"], model),  # one model init, not two
-        ActionNormalizer.from_dict(meta["action_stats"]),
-        cfg,
-    )
+        bound["cfg"] = cfg = to_dataclass(saved, PretrainConfig)
+        return build_model(cfg, vae_weights=False), cfg.trainer.optim()
+
+    model, meta, _ = restore_ema(run_dir, step, build)
+    return model, ActionNormalizer.from_dict(meta["action_stats"]), bound["cfg"]

@@ -34,7 +34,7 @@ from exumi_jax.sim.tasks.demos import EVAL_SEED, collect_demos, evaluate
 from exumi_jax.sim.tasks.rollout import RandomController
 from exumi_jax.training.config import WANDB_MODES, ModelConfig, TrainerConfig
 from exumi_jax.training.model import checkpoint_step
-from exumi_jax.training.policy_train import TACTILE, PolicyTrainConfig, _policy_trainer
+from exumi_jax.training.policy_train import TACTILE, PolicyTrainConfig, policy_trainer
 
 __all__ = ["PolicyTableConfig", "run_table", "write_table", "LABELS"]
 
@@ -68,7 +68,7 @@ class PolicyTableConfig:
     pretrain_trainer: TrainerConfig = field(default_factory=TrainerConfig)
     env: TaskConfig = field(default_factory=TaskConfig)
     policy: PolicyConfig = field(default_factory=PolicyConfig)
-    trainer: TrainerConfig = field(default_factory=_policy_trainer)
+    trainer: TrainerConfig = field(default_factory=policy_trainer)
     wandb: str = "disabled"
     progress: bool = True
 

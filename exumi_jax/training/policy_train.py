@@ -27,7 +27,6 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
-import orbax.checkpoint as ocp
 from flax import nnx
 
 from exumi_jax.batch import ACTION
@@ -39,8 +38,7 @@ from exumi_jax.sim.tasks import TASKS, TaskConfig
 from exumi_jax.sim.tasks.demos import collect_demos
 from exumi_jax.training import loop
 from exumi_jax.training.config import PretrainConfig, TrainerConfig
-from exumi_jax.training.model import build_model, checkpoint_step, frozen, load_run
-from exumi_jax.training.state import init_state, make_optimizer
+from exumi_jax.training.model import build_model, checkpoint_step, load_run, restore_ema
 from exumi_jax.training.step import ModelBinder
 
 __all__ = ["PolicyTrainConfig", "run", "load_policy", "LoadedPolicy", "TACTILE"]
@@ -48,7 +46,8 @@ __all__ = ["PolicyTrainConfig", "run", "load_policy", "LoadedPolicy", "TACTILE"]
 TACTILE = ("none", "direct", "byol", "tpp")
 
 
-def _policy_trainer() -> TrainerConfig:
+def policy_trainer() -> TrainerConfig:
+    """The policy's trainer defaults (schema of ``trainer.*`` in train_policy and policy_table)."""
     return TrainerConfig(lr=3e-4, warmup_steps=100, max_steps=2000, weight_decay=1e-4,
                          batch_size=32, eval_every=500, checkpoint_every=500, log_every=50,
                          ema_decay=0.99, eval_batches=8)  # fmt: skip
@@ -70,7 +69,7 @@ class PolicyTrainConfig:
     env: TaskConfig = field(default_factory=TaskConfig)
     policy: PolicyConfig = field(default_factory=PolicyConfig)
     data: PolicyDataConfig = field(default_factory=PolicyDataConfig)
-    trainer: TrainerConfig = field(default_factory=_policy_trainer)
+    trainer: TrainerConfig = field(default_factory=policy_trainer)
     run_dir: str = ""
     wandb: str = "offline"
     distributed: bool = False
@@ -248,11 +247,8 @@ class LoadedPolicy:
 
 def load_policy(run_dir: str | Path, step: int | None = None) -> LoadedPolicy:
     """The policy of a ``train_policy`` run at ``step`` (None = its newest checkpoint)."""
-    ckpt_dir = Path(run_dir).resolve() / "checkpoints"
-    step = checkpoint_step(run_dir, step)
-    manager = ocp.CheckpointManager(ckpt_dir, options=ocp.CheckpointManagerOptions(create=False))
-    try:
-        meta = manager.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
+
+    def build(meta: dict):
         if "proprio_stats" not in meta:
             raise ValueError(f"{run_dir} is not a policy run (no proprio statistics)")
         pcfg = to_dataclass(meta["policy"], PolicyConfig)
@@ -260,19 +256,12 @@ def load_policy(run_dir: str | Path, step: int | None = None) -> LoadedPolicy:
         if pcfg.tactile == "frozen":  # its structure; the weights come with the policy's
             encoder = build_model(to_dataclass(meta["encoder"]["config"], PretrainConfig),
                                   vae_weights=False)  # fmt: skip
-        model = build_policy(pcfg, encoder, 0)
-        _, template, _ = nnx.split(model, nnx.Param, ...)
-        tr = to_dataclass(meta["config"]["trainer"], TrainerConfig)
-        tx = make_optimizer(tr.optim(), nnx.to_pure_dict(template), frozen(model))
-        abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, init_state(model, tx, 0)[2])
-        state = manager.restore(
-            step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract))
-        )["state"]
-    finally:
-        manager.close()
-    graphdef, template, rest = nnx.split(model, nnx.Param, ...)
+        trainer = to_dataclass(meta["config"]["trainer"], TrainerConfig)
+        return build_policy(pcfg, encoder, 0), trainer.optim()
+
+    model, meta, step = restore_ema(run_dir, step, build)
     return LoadedPolicy(
-        model=ModelBinder(graphdef, template, rest)(jax.device_get(state["ema"])),
+        model=model,
         action_stats=ActionNormalizer.from_dict(meta["action_stats"]),
         proprio_stats=ActionNormalizer.from_dict(meta["proprio_stats"]),
         task=meta["config"]["task"],

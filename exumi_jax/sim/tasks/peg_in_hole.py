@@ -161,7 +161,7 @@ class PegInHoleExpert:
     def __init__(self, env: PegInHole, blind: bool = False):
         self.env, self.blind = env, blind
 
-    def reset(self) -> None:
+    def reset(self, seed: int | None = None) -> None:
         pass
 
     def __call__(self, obs: dict[str, np.ndarray]) -> np.ndarray:

@@ -155,7 +155,7 @@ class PullDrawerExpert:
         self.env, self.blind = env, blind
         self.regrip = 0  # control steps into the re-grip
 
-    def reset(self) -> None:
+    def reset(self, seed: int | None = None) -> None:
         self.regrip = 0
 
     def __call__(self, obs: dict[str, np.ndarray]) -> np.ndarray:

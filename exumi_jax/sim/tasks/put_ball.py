@@ -146,7 +146,7 @@ class PutBallExpert:
         self.env, self.blind = env, blind
         self.phase = "check"
 
-    def reset(self) -> None:
+    def reset(self, seed: int | None = None) -> None:
         self.phase = "check"
 
     def _toward(self, target: np.ndarray, speed: float) -> np.ndarray:

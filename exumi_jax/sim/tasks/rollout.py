@@ -1,7 +1,7 @@
 """Running a controller on a task: episodes, outcomes, the random floor, rollout GIFs.
 
 A *controller* is any callable ``obs -> actions (k, 10)`` (absolute, see
-:mod:`exumi_jax.sim.tasks.base`) with a ``reset()`` method; the experts, :class:`RandomController`
+:mod:`exumi_jax.sim.tasks.base`) with a ``reset(seed)`` method; the experts, :class:`RandomController`
 and the learned policy's runner all are.
 """
 
@@ -67,10 +67,7 @@ def rollout(
     Returns the outcome and, with ``record``, every observation (the reset one first).
     """
     obs = env.reset(seed)
-    try:
-        controller.reset(seed)
-    except TypeError:
-        controller.reset()
+    controller.reset(seed)
     frames = [obs] if record else []
     done, info = False, env.info()
     while not done:
