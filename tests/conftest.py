@@ -19,7 +19,14 @@ from pathlib import Path  # noqa: E402
 import pytest  # noqa: E402
 
 from exumi_jax.assets import SENSOR_LEFT  # noqa: E402
+from exumi_jax.data.policy_samples import PolicyDataConfig  # noqa: E402
+from exumi_jax.models.byol import BYOLConfig  # noqa: E402
+from exumi_jax.models.policy import PolicyConfig, ViTConfig  # noqa: E402
 from exumi_jax.sim.synthetic import SyntheticConfig, generate_dataset  # noqa: E402
+from exumi_jax.sim.tasks import TaskConfig  # noqa: E402
+from exumi_jax.sim.tasks.demos import collect_demos  # noqa: E402
+from exumi_jax.training.config import TrainerConfig  # noqa: E402
+from exumi_jax.training.policy_train import PolicyTrainConfig  # noqa: E402
 
 # derived statistics (and generated defaults) go to a cache folder: keep the tests' own, so the
 # suite never reads or fills the user's ~/.cache/exumi_jax (subprocesses inherit it)
@@ -43,3 +50,30 @@ def tiny_dataset(tmp_path_factory, tiny_cfg) -> Path:
     out = tmp_path_factory.mktemp("data") / "tiny.zarr"
     generate_dataset(out, tiny_cfg, progress=False)
     return out
+
+
+# ---------------------------------------------------------------- tiny policies (peg_in_hole)
+POLICY_ENV = TaskConfig(tactile_resolution=16, rgb_resolution=32)
+
+
+@pytest.fixture(scope="session")
+def peg_demos(tmp_path_factory) -> Path:
+    """12 scripted peg_in_hole demonstrations at 16 px touch, 32 px RGB."""
+    path = tmp_path_factory.mktemp("demos") / "peg.zarr"
+    collect_demos("peg_in_hole", path, episodes=12, env_cfg=POLICY_ENV, progress=False)
+    return path
+
+
+def tiny_policy_cfg(demos, run_dir, tactile="direct", steps=6) -> PolicyTrainConfig:
+    """A policy small enough to train in seconds (every test that trains one uses this, so the
+    persistent XLA cache compiles its step once)."""
+    small = PolicyConfig(vit=ViTConfig(patch_size=8, width=32, depth=1, heads=2), width=32,
+                         depth=1, heads=2, train_steps=20, sample_steps=4,
+                         direct=BYOLConfig(channels=[8, 16], feature_dim=16))  # fmt: skip
+    return PolicyTrainConfig(
+        task="peg_in_hole", tactile=tactile, demos=str(demos), run_dir=str(run_dir),
+        policy=small, data=PolicyDataConfig(val_every=4),
+        trainer=TrainerConfig(lr=1e-3, warmup_steps=2, max_steps=steps, batch_size=8,
+                              eval_every=steps, checkpoint_every=3, log_every=1, eval_batches=1),
+        wandb="disabled",
+    )  # fmt: skip

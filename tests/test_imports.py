@@ -13,11 +13,23 @@ ALLOWED = {
     "assets": set(),
     "cli": set(),
     "batch": set(),
+    "deploy": set(),  # the robot computer's runtime: jax, numpy and the stdlib only (below)
     "hw": {"", "geometry", "hw"},
     "data": {"geometry", "hw", "batch", "data"},
     "sim": {"geometry", "assets", "hw", "batch", "data", "sim"},
     "models": {"batch", "models"},  # the batch contract imports nothing
-    "training": {"cli", "geometry", "batch", "data", "models", "training", "sim"},
+    "training": {
+        "",
+        "cli",
+        "geometry",
+        "assets",
+        "batch",
+        "deploy",
+        "data",
+        "models",
+        "training",
+        "sim",
+    },  # fmt: skip
 }
 # training reaches sim only through the default-dataset resolver and the tasks' interface
 # (environments, experts, demonstrations, evaluation), never the play world's internals
@@ -67,3 +79,16 @@ def test_the_rule_sees_a_violation(tmp_path):
     bad = tmp_path / "x.py"
     bad.write_text("from exumi_jax.training.state import init_state\nimport exumi_jax.sim.play\n")
     assert [_part(m) for m, _ in _imports(bad)] == ["training", "sim"]
+
+
+def test_the_deploy_runtime_imports_only_jax_numpy_and_the_stdlib():
+    import sys
+
+    path = PACKAGE / "deploy.py"
+    roots = set()
+    for node in ast.walk(ast.parse(path.read_text(), str(path))):
+        if isinstance(node, ast.Import):
+            roots |= {a.name.split(".")[0] for a in node.names}
+        elif isinstance(node, ast.ImportFrom) and node.level == 0:
+            roots.add(node.module.split(".")[0])
+    assert roots - sys.stdlib_module_names == {"jax", "numpy"}

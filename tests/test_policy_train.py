@@ -9,6 +9,8 @@ import sys
 import jax
 import numpy as np
 import pytest
+from conftest import POLICY_ENV as ENV
+from conftest import tiny_policy_cfg
 
 from exumi_jax import geometry
 from exumi_jax.data.policy_samples import (
@@ -18,36 +20,19 @@ from exumi_jax.data.policy_samples import (
     pose_mats,
     relative_actions,
 )
-from exumi_jax.models.byol import BYOLConfig
-from exumi_jax.models.policy import PolicyConfig, ViTConfig
-from exumi_jax.sim.tasks import TaskConfig, make_expert, make_task
+from exumi_jax.sim.tasks import make_expert, make_task
 from exumi_jax.sim.tasks.demos import collect_demos
 from exumi_jax.sim.tasks.rollout import rollout
-from exumi_jax.training.config import TrainerConfig
 from exumi_jax.training.policy_runner import PolicyController, chunk_to_actions
-from exumi_jax.training.policy_train import PolicyTrainConfig, load_policy, run
-
-ENV = TaskConfig(tactile_resolution=16, rgb_resolution=32)
+from exumi_jax.training.policy_train import load_policy, run
 
 
 @pytest.fixture(scope="module")
-def demos(tmp_path_factory):
-    path = tmp_path_factory.mktemp("demos") / "peg.zarr"
-    collect_demos("peg_in_hole", path, episodes=12, env_cfg=ENV, progress=False)
-    return path
+def demos(peg_demos):
+    return peg_demos
 
 
-def _cfg(demos, run_dir, tactile="direct", steps=6) -> PolicyTrainConfig:
-    small = PolicyConfig(vit=ViTConfig(patch_size=8, width=32, depth=1, heads=2), width=32,
-                         depth=1, heads=2, train_steps=20, sample_steps=4,
-                         direct=BYOLConfig(channels=[8, 16], feature_dim=16))  # fmt: skip
-    return PolicyTrainConfig(
-        task="peg_in_hole", tactile=tactile, demos=str(demos), run_dir=str(run_dir),
-        policy=small, data=PolicyDataConfig(val_every=4),
-        trainer=TrainerConfig(lr=1e-3, warmup_steps=2, max_steps=steps, batch_size=8,
-                              eval_every=steps, checkpoint_every=3, log_every=1, eval_batches=1),
-        wandb="disabled",
-    )  # fmt: skip
+_cfg = tiny_policy_cfg
 
 
 def test_demos_keep_successes_and_record_every_seed(demos):

@@ -229,6 +229,18 @@ def test_load_run_gives_the_trained_ema_model(data, tmp_path):
         load_run(tmp_path / "r", step=7)
     with pytest.raises(FileNotFoundError, match="no checkpoint"):
         load_run(tmp_path / "nothing")
+    # the deployment artifact of this run's encoder (issue "deployment export") reproduces it
+    from exumi_jax import deploy
+    from exumi_jax.training.export import export
+
+    encoder = deploy.load(export(tmp_path / "r", tmp_path / "enc", platforms=("cpu",)))
+    assert isinstance(encoder, deploy.TactileEncoder)
+    assert encoder.spec == {"tactile_combined": {"shape": [-1, 4, 16, 16, 3], "dtype": "uint8"}}
+    frames = np.asarray(jax.random.randint(jax.random.key(6), (3, 4, 16, 16, 3), 0, 256), np.uint8)
+    got = encoder({"tactile_combined": frames})
+    want = model.encode_tactile(frames.astype(np.float32) / 255.0)
+    assert got.shape == want.shape == (3, encoder.manifest["encoder"]["feature_dim"])
+    np.testing.assert_allclose(got, want, atol=1e-5)
 
 
 def test_one_step_on_four_devices_equals_one_device(data, tmp_path):

@@ -14,38 +14,12 @@ import jax
 import numpy as np
 from flax import nnx
 
-from exumi_jax import geometry
 from exumi_jax.batch import HISTORY_FRAMES, OBS_HORIZON
 from exumi_jax.data.policy_samples import observation, pose_mats
-from exumi_jax.sim.tasks.base import encode_action
+from exumi_jax.deploy import chunk_to_actions  # one implementation: the artifact runs it too
 from exumi_jax.training.policy_train import LoadedPolicy
 
 __all__ = ["PolicyController", "chunk_to_actions"]
-
-
-def chunk_to_actions(chunk: np.ndarray, current: np.ndarray, width: float) -> np.ndarray:
-    """Un-normalized relative chunk ``(Ta, 10)``, the current pose ``(4, 4)`` and width (m) ->
-    absolute actions ``(Ta, 10)`` (pos, rot6d, width) for :meth:`TaskEnv.step`."""
-    d6 = np.array(chunk[:, 3:9], np.float64)
-    a, b = d6[:, :3], d6[:, 3:]
-    n1 = np.linalg.norm(a, axis=1)
-    n2 = np.linalg.norm(
-        b - np.sum(a * b, axis=1, keepdims=True) * a / np.maximum(n1, 1e-12)[:, None] ** 2, axis=1
-    )
-    # a network's rot6d can be degenerate (both rows ~0 or parallel): keep the orientation there
-    bad = (n1 < 1e-6) | (n2 < 1e-6)
-    d6[bad] = [1.0, 0.0, 0.0, 0.0, 1.0, 0.0]
-    rel = np.zeros((len(chunk), 4, 4))
-    rel[:, :3, :3] = geometry.rot6d_to_mat(d6)
-    rel[:, :3, 3] = chunk[:, :3]
-    rel[:, 3, 3] = 1.0
-    world = current[None] @ rel
-    return np.stack(
-        [
-            encode_action(w[:3, 3], w[:3, :3], width + float(c[9]))
-            for w, c in zip(world, chunk, strict=True)
-        ]
-    )
 
 
 class PolicyController:
