@@ -1,11 +1,10 @@
 """Pretraining: loss falls, the trained model uses its inputs, resume equality (parameters, EMA,
-optimizer state, eval), multi-device equality, CLI, checkpoints."""
+optimizer state, eval), CLI, checkpoints (multi-device equality: test_data_parallel.py)."""
 
 import json
 import os
 import subprocess
 import sys
-import textwrap
 from pathlib import Path
 
 import jax
@@ -178,24 +177,32 @@ def test_trained_model_uses_actions_history_and_rgb(trained, data):
         assert norm > 2e-5, f"|d diffusion / d {key}| = {norm:.2e}"
 
 
-def test_resume_continues_exactly(data, tmp_path):
+@pytest.fixture(scope="module")
+def six_steps(data, tmp_path_factory):
+    """``(run dir, result with the final state)`` of 6 steps in one go: the straight run of the
+    resume test and the run that load_run and the encoder export read."""
+    run_dir = tmp_path_factory.mktemp("six") / "a"
+    return run_dir, run(make_cfg(data, run_dir), progress=False, return_state=True)
+
+
+def test_resume_continues_exactly(data, six_steps, tmp_path):
     """6 steps in one go == 3 steps, stop, resume, 3 steps: the train losses, the eval row, and
     the final parameters, EMA, optimizer state, step and RNG."""
-    run(make_cfg(data, tmp_path / "a"), progress=False)
+    a_dir = six_steps[0]
     run(make_cfg(data, tmp_path / "b"), progress=False, stop_at=3)
     assert final_state(tmp_path / "b")[0] == 3
     run(make_cfg(data, tmp_path / "b"), progress=False)
-    la = [(r["step"], r["train/loss"]) for r in rows(tmp_path / "a") if "train/loss" in r]
+    la = [(r["step"], r["train/loss"]) for r in rows(a_dir) if "train/loss" in r]
     lb = [(r["step"], r["train/loss"]) for r in rows(tmp_path / "b") if "train/loss" in r]
     assert [s for s, _ in la] == [1, 2, 3, 4, 5, 6] == [s for s, _ in lb]
     np.testing.assert_allclose([v for _, v in la], [v for _, v in lb], rtol=1e-6)
     # the eval at the end uses the EMA weights: it only matches if the EMA was restored
-    ea = [r for r in rows(tmp_path / "a") if "val/mse" in r]
+    ea = [r for r in rows(a_dir) if "val/mse" in r]
     eb = [r for r in rows(tmp_path / "b") if "val/mse" in r]
     assert [r["step"] for r in ea] == [6] == [r["step"] for r in eb]
     for key in ("val/mse", "val/mse_shuffled_actions"):
         np.testing.assert_allclose(ea[0][key], eb[0][key], rtol=1e-6, err_msg=key)
-    sa, a = final_state(tmp_path / "a")
+    sa, a = final_state(a_dir)
     sb, b = final_state(tmp_path / "b")
     assert sa == sb == 6 and int(a["step"]) == int(b["step"]) == 6
     np.testing.assert_array_equal(a["rng"], b["rng"])
@@ -210,12 +217,12 @@ def test_resume_continues_exactly(data, tmp_path):
     assert float(optax.global_norm(a["opt_state"])) > 0
 
 
-def test_load_run_gives_the_trained_ema_model(data, tmp_path):
-    cfg = make_cfg(data, tmp_path / "r")  # the config of the resume test: compiled once
-    res = run(cfg, progress=False, return_state=True)
-    model, normalizer, loaded = load_run(tmp_path / "r")
+def test_load_run_gives_the_trained_ema_model(data, six_steps, tmp_path):
+    r, res = six_steps
+    cfg = make_cfg(data, r)
+    model, normalizer, loaded = load_run(r)
     assert loaded == cfg
-    meta = ocp.CheckpointManager(tmp_path / "r" / "checkpoints").restore(
+    meta = ocp.CheckpointManager(r / "checkpoints").restore(
         6, args=ocp.args.Composite(meta=ocp.args.JsonRestore())
     )["meta"]
     assert normalizer.to_dict() == meta["action_stats"]
@@ -226,14 +233,14 @@ def test_load_run_gives_the_trained_ema_model(data, tmp_path):
     raw = model_with_params(cfg, res["state"]["params"]).encode_tactile(history)
     assert not np.allclose(raw, want)
     with pytest.raises(FileNotFoundError, match="no checkpoint at step 7"):
-        load_run(tmp_path / "r", step=7)
+        load_run(r, step=7)
     with pytest.raises(FileNotFoundError, match="no checkpoint"):
         load_run(tmp_path / "nothing")
     # the deployment artifact of this run's encoder (issue "deployment export") reproduces it
     from exumi_jax import deploy
     from exumi_jax.training.export import export
 
-    encoder = deploy.load(export(tmp_path / "r", tmp_path / "enc", platforms=("cpu",)))
+    encoder = deploy.load(export(r, tmp_path / "enc", platforms=("cpu",)))
     assert isinstance(encoder, deploy.TactileEncoder)
     assert encoder.spec == {"tactile_combined": {"shape": [-1, 4, 16, 16, 3], "dtype": "uint8"}}
     frames = np.asarray(jax.random.randint(jax.random.key(6), (3, 4, 16, 16, 3), 0, 256), np.uint8)
@@ -241,52 +248,6 @@ def test_load_run_gives_the_trained_ema_model(data, tmp_path):
     want = model.encode_tactile(frames.astype(np.float32) / 255.0)
     assert got.shape == want.shape == (3, encoder.manifest["encoder"]["feature_dim"])
     np.testing.assert_allclose(got, want, atol=1e-5)
-
-
-def test_one_step_on_four_devices_equals_one_device(data, tmp_path):
-    script = textwrap.dedent(f"""
-        import numpy as np, jax, optax
-        from flax import nnx
-        from exumi_jax.cli import to_dataclass
-        from exumi_jax.data.pipeline import chunk_dataset
-        from exumi_jax.training.config import PretrainConfig
-        from exumi_jax.training.model import build_model
-        from exumi_jax.training.state import init_state
-        from exumi_jax.training.step import ModelBinder, make_mesh, make_train_step, replicate, shard_batch
-        assert len(jax.devices()) == 4
-        cfg = to_dataclass({{"data": {{"path": {str(data)!r}}}, "model": {TINY_MODEL!r}}}, PretrainConfig)
-        ds = chunk_dataset({str(data)!r}, seed=0, resolution=16, rgb_resolution=16, samples_per_epoch=4)
-        batch = {{k: np.stack([ds[i][k] for i in range(4)]) for k in ds[0]}}
-        out = []
-        for n in (1, 4):
-            model = build_model(cfg)
-            _, template, _ = nnx.split(model, nnx.Param, ...)
-            # plain SGD: updates are linear in the gradients, so parameter equality is well posed
-            # (Adam's g / sqrt(v) turns a 1e-12 difference in a near-zero gradient into +-lr)
-            tx = optax.sgd(1e-2)
-            graphdef, rest, state = init_state(model, tx, 0)
-            step = make_train_step(ModelBinder(graphdef, template, rest), tx, 0.9)
-            mesh = make_mesh(n)
-            state = replicate(state, mesh)
-            before = jax.device_get(state["params"])
-            state, m = step(state, shard_batch(batch, mesh))
-            moved = [not np.array_equal(a, b) for a, b in zip(jax.tree.leaves(before), jax.tree.leaves(jax.device_get(state["params"])))]
-            assert sum(moved) > len(moved) // 2, "the step must actually update the parameters"
-            out.append((float(m["loss"]), jax.device_get(state["params"])))
-        (l1, p1), (l4, p4) = out
-        assert abs(l1 - l4) < 1e-5 * max(1, abs(l1)), (l1, l4)
-        for a, b in zip(jax.tree.leaves(p1), jax.tree.leaves(p4)):
-            np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-7)
-        print("EQUAL", l1, l4)
-    """)
-    env = dict(
-        os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", PYTHONPATH=str(ROOT)
-    )
-    res = subprocess.run(
-        [sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=600
-    )
-    assert res.returncode == 0, res.stderr[-3000:]
-    assert "EQUAL" in res.stdout
 
 
 def test_cli_end_to_end_and_rerun_resumes(data, tmp_path):
