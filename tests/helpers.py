@@ -41,3 +41,13 @@ def read_only(path: Path) -> Iterator[Path]:
     finally:
         for p in nodes:
             p.chmod(p.stat().st_mode | stat.S_IWUSR)
+
+
+def tiny_train_data(out: Path) -> Path:
+    """The 5-episode, 16 px synthetic play set the pretraining tests train on."""
+    from exumi_jax.sim.synthetic import SyntheticConfig, generate_dataset
+
+    generate_dataset(
+        out, SyntheticConfig(episodes=5, seed=1, resolution=16, episode_seconds=3.0), progress=False
+    )
+    return out

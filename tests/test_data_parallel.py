@@ -9,20 +9,14 @@ import textwrap
 from pathlib import Path
 
 import pytest
-from helpers import TINY_MODEL
-
-from exumi_jax.sim.synthetic import SyntheticConfig, generate_dataset
+from helpers import TINY_MODEL, tiny_train_data
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture(scope="module")
 def data(tmp_path_factory):
-    out = tmp_path_factory.mktemp("dp") / "tiny.zarr"
-    generate_dataset(
-        out, SyntheticConfig(episodes=5, seed=1, resolution=16, episode_seconds=3.0), progress=False
-    )
-    return out
+    return tiny_train_data(tmp_path_factory.mktemp("dp") / "tiny.zarr")
 
 
 def test_one_step_on_four_devices_equals_one_device(data, tmp_path):

@@ -14,12 +14,11 @@ import optax
 import orbax.checkpoint as ocp
 import pytest
 from flax import nnx
-from helpers import TINY_MODEL
+from helpers import TINY_MODEL, tiny_train_data
 
 from exumi_jax.cli import to_dataclass
 from exumi_jax.data.pipeline import chunk_dataset
 from exumi_jax.models.tpp import TPP
-from exumi_jax.sim.synthetic import SyntheticConfig, generate_dataset
 from exumi_jax.training import load_run
 from exumi_jax.training.config import PretrainConfig
 from exumi_jax.training.logger import MetricsLogger
@@ -32,11 +31,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 @pytest.fixture(scope="module")
 def data(tmp_path_factory):
-    out = tmp_path_factory.mktemp("train") / "tiny.zarr"
-    generate_dataset(
-        out, SyntheticConfig(episodes=5, seed=1, resolution=16, episode_seconds=3.0), progress=False
-    )
-    return out
+    return tiny_train_data(tmp_path_factory.mktemp("train") / "tiny.zarr")
 
 
 def make_cfg(data, run_dir, **trainer):
