@@ -4,6 +4,7 @@
     python -m experiments.sweep out=D model=tiny trainer.max_steps=300 seeds=[0,1,2]
     python -m experiments.sweep out=D ablations=[full,no_action] data.path=data/cups.zarr
     python -m experiments.sweep out=D baselines=[byol] probes=true    # + BYOL and the probes
+    python -m experiments.sweep out=D parallel=2     # two runs at once, one core each
 
 Re-running the same command skips finished runs and resumes interrupted ones.
 """
@@ -19,26 +20,19 @@ if __name__ == "__main__":  # first: glibc reads GLIBC_TUNABLES only at process 
 
 import time
 
-import jax
-
 from exumi_jax.cli import hydra_entry_point
-from exumi_jax.data.stats import cache_root
-from exumi_jax.training.sweep import SweepConfig, run_probes, run_sweep
+from exumi_jax.training.sweep import (
+    SweepConfig,
+    persistent_compile_cache,
+    run_probes,
+    run_sweep,
+)
 from exumi_jax.training.sweep_table import write_probe_results, write_results
-
-
-def _persistent_compile_cache() -> None:
-    """Keep compiled programs on disk: every seed of an ablation (and a resumed run) compiles
-    the same programs, which on 2 cores costs about 30 s a run. A cache the user configured
-    (``JAX_COMPILATION_CACHE_DIR``) wins; this one is ``$EXUMI_CACHE/xla``."""
-    if not jax.config.jax_compilation_cache_dir:
-        jax.config.update("jax_compilation_cache_dir", str(cache_root() / "xla"))
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 
 
 def sweep(cfg: SweepConfig) -> dict:
     t0 = time.perf_counter()
-    _persistent_compile_cache()
+    persistent_compile_cache()
     rows = run_sweep(cfg)
     paths = write_results(rows, cfg.out)
     print(paths["table"].read_text())

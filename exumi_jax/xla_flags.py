@@ -22,12 +22,16 @@ from __future__ import annotations
 import os
 from importlib import metadata
 
-__all__ = ["CPU_DEFAULTS", "apply_cpu_defaults"]
+__all__ = ["CPU_DEFAULTS", "ONE_CORE", "apply_cpu_defaults", "add_flags"]
 
 CPU_DEFAULTS = {
     "xla_cpu_enable_concurrency_optimized_scheduler": "false",
     "xla_cpu_experimental_ynn_fusion_type": "",
 }
+# for a process pinned to one core beside others (``experiments.sweep parallel=2``): Eigen's
+# multi-threaded kernels only add synchronisation there; two such tiny-TPP processes train
+# 58.8 samples/s together against 49.8 for one process on both cores (session 12)
+ONE_CORE = {"xla_cpu_multi_thread_eigen": "false"}
 _JAXLIB_MINOR = "0.10."
 
 
@@ -41,10 +45,15 @@ def apply_cpu_defaults(environ: dict | None = None) -> list[str]:
             return []
     except metadata.PackageNotFoundError:
         return []
+    return add_flags(CPU_DEFAULTS, env)
+
+
+def add_flags(flags: dict[str, str], environ: dict | None = None) -> list[str]:
+    """Add those of ``flags`` that ``XLA_FLAGS`` does not set yet; returns the flags it added.
+    Only takes effect before the first computation of the process."""
+    env = os.environ if environ is None else environ
     current = env.get("XLA_FLAGS", "")
-    added = [
-        f"--{name}={value}" for name, value in CPU_DEFAULTS.items() if f"--{name}=" not in current
-    ]
+    added = [f"--{name}={value}" for name, value in flags.items() if f"--{name}=" not in current]
     if added:
         env["XLA_FLAGS"] = " ".join([current, *added]).strip()
     return added

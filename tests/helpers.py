@@ -5,7 +5,10 @@ from __future__ import annotations
 
 import contextlib
 import hashlib
+import json
+import os
 import stat
+import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -51,3 +54,29 @@ def tiny_train_data(out: Path) -> Path:
         out, SyntheticConfig(episodes=5, seed=1, resolution=16, episode_seconds=3.0), progress=False
     )
     return out
+
+
+def sweep_worker_stand_in(cfg, progress: bool = True) -> None:
+    """A picklable stand-in for ``pretrain.run`` in a sweep's spawned workers: writes one eval
+    row at ``max_steps`` and ``worker.json`` (pid, cores, XLA_FLAGS); fails on purpose for
+    the ``no_history`` runs while ``runs/fail_no_history`` exists, and is interrupted in the
+    ``no_rgb`` runs. The first run of each
+    worker waits (up to a minute) until two workers have started, so both take part."""
+    d = Path(cfg.run_dir)
+    print(f"stand-in training {d.name}", flush=True)
+    d.mkdir(parents=True, exist_ok=True)
+    (d.parent / f"worker_{os.getpid()}").touch()
+    deadline = time.monotonic() + 60
+    while len(list(d.parent.glob("worker_*"))) < 2 and time.monotonic() < deadline:
+        time.sleep(0.05)
+    worker = {"pid": os.getpid(), "cores": sorted(os.sched_getaffinity(0)),
+              "xla_flags": os.environ.get("XLA_FLAGS", "")}  # fmt: skip
+    (d / "worker.json").write_text(json.dumps(worker))
+    if cfg.ablation.name == "no_history" and (d.parent / "fail_no_history").exists():
+        raise RuntimeError("planted failure")
+    if cfg.ablation.name == "no_rgb":
+        raise KeyboardInterrupt  # as Ctrl-C in the terminal would
+    row = {"step": cfg.trainer.max_steps, "val/mse": 0.5 + 0.01 * cfg.trainer.seed,
+           "val/mse_shuffled_actions": 0.9, "val/mse_persistence": 1.0,
+           "val/mse_mean_frame": 2.0, "val/chunks": 8}  # fmt: skip
+    (d / "metrics.jsonl").write_text(json.dumps(row) + "\n")

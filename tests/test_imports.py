@@ -29,6 +29,7 @@ ALLOWED = {
         "models",
         "training",
         "sim",
+        "xla_flags",  # the sweep's one-core workers add their flags
     },  # fmt: skip
 }
 # training reaches sim only through the default-dataset resolver and the tasks' interface

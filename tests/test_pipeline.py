@@ -303,15 +303,21 @@ def test_worker_count_does_not_change_batches(play):
 
 
 def test_two_processes_read_disjoint_shards(play):
-    full = _batches(make_loader(play, 1, seed=4, shard_index=0, shard_count=1), 8)
-    s0 = _batches(make_loader(play, 1, seed=4, shard_index=0, shard_count=2), 4)
-    s1 = _batches(make_loader(play, 1, seed=4, shard_index=1, shard_count=2), 4)
-    # process k gets global samples k, k + 2, k + 4, ...: disjoint, and together the whole stream
-    for j in range(4):
-        assert _same(s0[j], full[2 * j]) and _same(s1[j], full[2 * j + 1])
-    keys0 = {(int(b["episode"][0]), tuple(b["frame_indices"][0])) for b in s0}
-    keys1 = {(int(b["episode"][0]), tuple(b["frame_indices"][0])) for b in s1}
-    assert not keys0 & keys1
+    full = _batches(make_loader(play, 4, seed=4, shard_index=0, shard_count=1), 3)
+    s0 = _batches(make_loader(play, 2, seed=4, shard_index=0, shard_count=2), 3)
+    s1 = _batches(make_loader(play, 2, seed=4, shard_index=1, shard_count=2), 3)
+    # at step j process k holds rows 2k, 2k + 1 of the j-th global batch of 4: the two
+    # processes' rows, process 0's first, are exactly the batch one process would read
+    for j in range(3):
+        for k in full[j]:
+            np.testing.assert_array_equal(np.concatenate([s0[j][k], s1[j][k]]), full[j][k])
+
+    def keys(batches):
+        return {(int(e), tuple(f)) for b in batches
+                for e, f in zip(b["episode"], b["frame_indices"], strict=True)}  # fmt: skip
+
+    keys0, keys1 = keys(s0), keys(s1)
+    assert not keys0 & keys1 and len(keys0) == len(keys1) == 6
 
 
 def test_activity_cached_outside_the_dataset_and_invalidated(play, caplog):

@@ -2,14 +2,23 @@
 runs skipped, interrupted ones resumed, and the paper-style table."""
 
 import csv
+import json
+import multiprocessing
+from pathlib import Path
 
 import pytest
-from helpers import TINY_MODEL
+from helpers import TINY_MODEL, sweep_worker_stand_in
 
 from exumi_jax.cli import ConfigError, to_dataclass
 from exumi_jax.sim.synthetic import SyntheticConfig, generate_dataset
 from exumi_jax.training.pretrain import run
-from exumi_jax.training.sweep import SweepConfig, last_eval, run_probes, run_sweep
+from exumi_jax.training.sweep import (
+    SweepConfig,
+    core_groups,
+    last_eval,
+    run_probes,
+    run_sweep,
+)
 from exumi_jax.training.sweep_table import (
     summarize,
     table_markdown,
@@ -112,7 +121,6 @@ def test_sweep_trains_each_run_once_and_writes_the_table(tmp_path, data):
 def _fake_train(fail_on=None):
     """A stand-in for ``run`` that writes one eval row at max_steps (or is interrupted)."""
     import json
-    from pathlib import Path
 
     seen = []
 
@@ -171,3 +179,54 @@ def test_bad_sweep_configs_are_refused(tmp_path, data):
         sweep_cfg(tmp_path, data, seeds=[1, 1])
     with pytest.raises(ConfigError, match="baselines can be"):
         sweep_cfg(tmp_path, data, baselines=["simclr"])
+    with pytest.raises(ConfigError, match="parallel must be >= 1"):
+        sweep_cfg(tmp_path, data, parallel=0)
+
+
+def test_parallel_runs_get_disjoint_core_groups():
+    assert core_groups(2, [0, 1]) == [[0], [1]]
+    assert core_groups(2, [4, 5, 6, 7, 9]) == [[4, 5, 6], [7, 9]]
+    assert core_groups(1, [3, 1]) == [[1, 3]]
+    with pytest.raises(ValueError, match="parallel=3, but this process may run on 2 core"):
+        core_groups(3, [0, 1])
+
+
+def test_parallel_sweep_trains_in_pinned_single_threaded_workers(tmp_path, data):
+    # the real training runs in workers exactly as serially (tested above); here the
+    # machinery: spawned workers, one core each, the one-core XLA flags, logs, failures named
+    cfg = sweep_cfg(tmp_path / "sw", data, ablations=["full", "no_action", "no_history"],
+                    seeds=[0, 1], parallel=2)  # fmt: skip
+    (tmp_path / "sw" / "runs").mkdir(parents=True)
+    (tmp_path / "sw" / "runs" / "fail_no_history").touch()
+    with pytest.raises(RuntimeError, match=r"2 of 6 runs failed: .*no_history seed 0 .*train.log"):
+        run_sweep(cfg, train=sweep_worker_stand_in)
+    runs = tmp_path / "sw" / "runs"
+    seen = {}
+    for d in sorted(runs.glob("*_seed*")):
+        w = json.loads((d / "worker.json").read_text())
+        seen[d.name] = (w["pid"], tuple(w["cores"]))
+        assert "--xla_cpu_multi_thread_eigen=false" in w["xla_flags"]
+        assert f"stand-in training {d.name}" in (d / "train.log").read_text()
+        assert json.loads((d / "sweep.json").read_text())["wall_s"] > 0
+    assert len(seen) == 6 and len({p for p, _ in seen.values()}) == 2  # two workers
+    assert sorted({c for _, c in seen.values()}) == [(0,), (1,)]  # one core each
+    assert "planted failure" in (runs / "no_history_seed1" / "train.log").read_text()
+    # the finished runs are kept: after the fix, a rerun trains only the two that failed
+    (runs / "fail_no_history").unlink()
+    rows = run_sweep(cfg, train=sweep_worker_stand_in)
+    assert [(r["ablation"], r["seed"]) for r in rows] == [
+        (a, s) for a in ("full", "no_action", "no_history") for s in (0, 1)
+    ]
+    pids = {d.name: json.loads((d / "worker.json").read_text())["pid"] for d in runs.glob("*_s*")}
+    assert {k: v for k, v in pids.items() if "no_history" not in k} == {
+        k: p for k, (p, _) in seen.items() if "no_history" not in k
+    }
+    assert pids["no_history_seed0"] != seen["no_history_seed0"][0]  # a new worker trained it
+
+    # Ctrl-C: the sweep stops (no queued run starts) and leaves no worker behind
+    cfg.ablations = ["no_rgb", "full", "no_action", "no_history"]
+    cfg.seeds = [5, 6, 7]
+    with pytest.raises(KeyboardInterrupt):
+        run_sweep(cfg, train=sweep_worker_stand_in)
+    assert multiprocessing.active_children() == []
+    assert len(list(runs.glob("*_seed[567]"))) < 12

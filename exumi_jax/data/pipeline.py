@@ -317,9 +317,11 @@ class ChunkSource:
         Val runs once over its fixed chunks, the same batches in the same order on every
         iteration; its last batch is padded to ``batch_size`` (every process the same number
         of batches) with copies of the first chunks flagged ``valid = False``, so no chunk is
-        dropped and none counts twice. Each JAX process reads a disjoint slice of the sample
-        indices (``shard_index`` of ``shard_count``, default ``jax.process_index()`` of
-        ``jax.process_count()``).
+        dropped and none counts twice. Each JAX process (``shard_index`` of ``shard_count``,
+        default ``jax.process_index()`` of ``jax.process_count()``) reads every
+        ``shard_count``-th batch of consecutive samples, starting at its own: together they
+        read the stream once, and step k's batches are process-for-process the slices of the
+        k-th global batch of ``batch_size * shard_count`` consecutive samples.
         """
         if batch_size < 1:
             raise ValueError("batch_size must be >= 1")
@@ -336,9 +338,12 @@ class ChunkSource:
         else:  # padded to whole batches on every process: indices >= epoch_len are padding
             per_step = batch_size * shard_count
             ds = grain.MapDataset.range(-(-sampler.epoch_len // per_step) * per_step)
+        # consecutive samples make a batch and process p takes batches p, p + n, ...: together
+        # the processes' batches are exactly the consecutive global batches one process
+        # loading batch_size * n would read (and the global array puts process 0's rows first)
         ds = ds.map_with_index(sampler)
-        ds = ds[shard_index::shard_count]
         ds = ds.batch(batch_size, drop_remainder=True)
+        ds = ds[shard_index::shard_count]
         it = ds.to_iter_dataset(
             grain.ReadOptions(num_threads=2, prefetch_buffer_size=prefetch_buffer)
         )

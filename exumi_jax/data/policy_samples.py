@@ -195,7 +195,21 @@ class PolicySource:
                           self.proprio_stats)  # fmt: skip
         return {**obs, ACTION: self.action_stats.normalize(act)}
 
-    def loader(self, split: str, batch_size: int, num_workers: int = 0) -> grain.IterDataset:
+    def loader(
+        self,
+        split: str,
+        batch_size: int,
+        num_workers: int = 0,
+        shard_index: int | None = None,
+        shard_count: int | None = None,
+    ) -> grain.IterDataset:
+        """Batches of ``batch_size`` for this process (``shard_index`` of ``shard_count``,
+        default ``jax.process_index()`` of ``jax.process_count()``): it takes every
+        ``shard_count``-th batch, starting at its own, as ``ChunkSource.loader`` does."""
+        if shard_index is None or shard_count is None:
+            import jax
+
+            shard_index, shard_count = jax.process_index(), jax.process_count()
         if not self.has_split(split):
             raise ValueError(f"{self.path}: no {split} episodes (val_every {self.cfg.val_every})")
         index = self.index[split]
@@ -213,8 +227,9 @@ class PolicySource:
             def fixed(i: int, _: int) -> dict[str, np.ndarray]:
                 return {**self.sample(*index[i % n]), "valid": np.bool_(i < n)}
 
-            ds = grain.MapDataset.range(-(-n // batch_size) * batch_size).map_with_index(fixed)
-        ds = ds.batch(batch_size, drop_remainder=True)
+            per_step = batch_size * shard_count  # every process the same number of batches
+            ds = grain.MapDataset.range(-(-n // per_step) * per_step).map_with_index(fixed)
+        ds = ds.batch(batch_size, drop_remainder=True)[shard_index::shard_count]
         it = ds.to_iter_dataset(grain.ReadOptions(num_threads=1, prefetch_buffer_size=2))
         if num_workers > 0:
             it = it.mp_prefetch(grain.MultiprocessingOptions(num_workers=num_workers))

@@ -28,6 +28,8 @@ from einops import rearrange
 from flax import nnx
 
 from exumi_jax.batch import TACTILE_HISTORY
+from exumi_jax.models import prng
+from exumi_jax.models.prng import conv_kernel_init
 from exumi_jax.models.vae import _groups, _levels
 
 __all__ = ["BYOLConfig", "BYOL", "augment", "target_update"]
@@ -71,7 +73,7 @@ class FrameEncoder(nnx.Module):
     global average pool, a linear map to ``feature_dim``."""
 
     def __init__(self, cfg: BYOLConfig, *, rngs: nnx.Rngs):
-        self.stem = nnx.Conv(3, cfg.channels[0], (3, 3), rngs=rngs)
+        self.stem = nnx.Conv(3, cfg.channels[0], (3, 3), kernel_init=conv_kernel_init, rngs=rngs)
         self.blocks, self.downs, c = _levels(cfg.channels, cfg.blocks, 2, rngs=rngs)
         self.norm = nnx.GroupNorm(c, num_groups=_groups(c), rngs=rngs)
         self.out = nnx.Linear(c, cfg.feature_dim, rngs=rngs)
@@ -127,12 +129,12 @@ def augment(x: jax.Array, key: jax.Array, cfg: BYOLConfig) -> jax.Array:
     Gaussian sensor noise; clipped to [0, 1]. Nothing moves: no translation, crop or flip."""
     n, c = x.shape[0], x.shape[-1]
     k_gain, k_bright, k_blur, k_noise = jax.random.split(key, 4)
-    gain = 1.0 + cfg.gain * jax.random.uniform(k_gain, (n, 1, 1, c), minval=-1.0, maxval=1.0)
-    shift = cfg.brightness * jax.random.uniform(k_bright, (n, 1, 1, 1), minval=-1.0, maxval=1.0)
+    gain = 1.0 + cfg.gain * prng.uniform(k_gain, (n, 1, 1, c), minval=-1.0, maxval=1.0)
+    shift = cfg.brightness * prng.uniform(k_bright, (n, 1, 1, 1), minval=-1.0, maxval=1.0)
     y = x * gain + shift
-    blur = jax.random.uniform(k_blur, (n, 1, 1, 1)) < cfg.blur_prob
+    blur = prng.uniform(k_blur, (n, 1, 1, 1)) < cfg.blur_prob
     y = jnp.where(blur, _blur(y), y)
-    y = y + cfg.noise_std * jax.random.normal(k_noise, y.shape)
+    y = y + cfg.noise_std * prng.normal(k_noise, y.shape)
     return jnp.clip(y, 0.0, 1.0)
 
 

@@ -13,6 +13,7 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
+from exumi_jax.models import prng
 from exumi_jax.models.layers import AdaLNBlock, BlockStack, timestep_embedding
 
 __all__ = ["DiffusionConfig", "CosineSchedule", "DenoiserMLP", "ddim_sample"]
@@ -143,7 +144,7 @@ def ddim_sample(
     """
     ts = jnp.linspace(schedule.steps - 1, 0, steps).round().astype(jnp.int32)
     t_next = jnp.concatenate([ts[1:], jnp.array([-1], jnp.int32)])
-    x = temperature * jax.random.normal(key, shape)
+    x = temperature * prng.normal(key, shape)
     b = shape[0]
 
     def step(x, pair):

@@ -26,6 +26,7 @@ from einops import rearrange
 from flax import nnx
 
 from exumi_jax.batch import ACTION_DIM, FUTURE_FRAMES, HISTORY_FRAMES
+from exumi_jax.models import prng
 from exumi_jax.models.layers import BlockStack, Mlp, TransformerBlock
 
 __all__ = ["FusionConfig", "FusionTransformer"]
@@ -57,7 +58,7 @@ class FusionConfig:
 
 
 def _init(shape, rngs: nnx.Rngs) -> nnx.Param:
-    return nnx.Param(0.02 * jax.random.normal(rngs.params(), shape))
+    return nnx.Param(0.02 * prng.normal(rngs.params(), shape))
 
 
 class FusionTransformer(nnx.Module):
@@ -112,8 +113,8 @@ class FusionTransformer(nnx.Module):
         if key is None or self.cfg.max_mask_ratio <= 0:
             return jnp.zeros((b, length), bool)
         k1, k2 = jax.random.split(key)
-        ratio = jax.random.uniform(k1, (), maxval=self.cfg.max_mask_ratio)
-        return jax.random.uniform(k2, (b, length)) < ratio
+        ratio = prng.uniform(k1, (), maxval=self.cfg.max_mask_ratio)
+        return prng.uniform(k2, (b, length)) < ratio
 
     def encode(
         self,

@@ -49,6 +49,7 @@ from exumi_jax.batch import (
     OBS_RGB,
     OBS_TACTILE,
 )
+from exumi_jax.models import prng
 from exumi_jax.models.byol import BYOLConfig, FrameEncoder
 from exumi_jax.models.diffusion import CosineSchedule, ddim_sample
 from exumi_jax.models.layers import (
@@ -59,6 +60,7 @@ from exumi_jax.models.layers import (
     modulate,
     timestep_embedding,
 )
+from exumi_jax.models.prng import conv_kernel_init
 
 __all__ = ["ViTConfig", "PolicyConfig", "ViT", "ActionDenoiser", "DiffusionPolicy"]
 
@@ -149,9 +151,11 @@ class ViT(nnx.Module):
 
     def __init__(self, cfg: ViTConfig, image_size: int, *, rngs: nnx.Rngs):
         p, w = cfg.patch_size, cfg.width
-        self.patch = nnx.Conv(3, w, (p, p), strides=(p, p), padding="VALID", rngs=rngs)
+        self.patch = nnx.Conv(
+            3, w, (p, p), strides=(p, p), padding="VALID", kernel_init=conv_kernel_init, rngs=rngs
+        )
         n = (image_size // p) ** 2
-        self.pos = nnx.Param(0.02 * jax.random.normal(rngs.params(), (1, n, w)))
+        self.pos = nnx.Param(0.02 * prng.normal(rngs.params(), (1, n, w)))
         self.blocks = BlockStack(lambda r: TransformerBlock(w, cfg.heads, rngs=r), cfg.depth,
                                  rngs=rngs)  # fmt: skip
         self.norm = nnx.LayerNorm(w, rngs=rngs)
@@ -201,7 +205,7 @@ class ActionDenoiser(nnx.Module):
     def __init__(self, cfg: PolicyConfig, cond_dim: int, *, rngs: nnx.Rngs):
         w = cfg.width
         self.inp = nnx.Linear(cfg.action_dim, w, rngs=rngs)
-        self.pos = nnx.Param(0.02 * jax.random.normal(rngs.params(), (1, cfg.action_horizon, w)))
+        self.pos = nnx.Param(0.02 * prng.normal(rngs.params(), (1, cfg.action_horizon, w)))
         self.cond = nnx.Linear(cond_dim, w, rngs=rngs)
         self.time = Mlp(w, w, w, rngs=rngs)
         self.blocks = BlockStack(lambda r: DiTBlock(w, cfg.heads, rngs=r), cfg.depth, rngs=rngs)
@@ -270,7 +274,7 @@ class DiffusionPolicy(nnx.Module):
         b = a0.shape[0]
         k_t, k_n = jax.random.split(key)
         t = jax.random.randint(k_t, (b,), 0, self.cfg.train_steps)
-        noise = jax.random.normal(k_n, a0.shape)
+        noise = prng.normal(k_n, a0.shape)
         a_t = self.schedule.q_sample(a0, t, noise)
         target = noise if self.cfg.prediction == "eps" else self.schedule.velocity(a0, t, noise)
         out = self.denoiser(a_t, t, self.encode_obs(batch))

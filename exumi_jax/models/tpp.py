@@ -51,9 +51,11 @@ from exumi_jax.batch import (
     HISTORY_FRAMES,
     TPP_KEYS,
 )
+from exumi_jax.models import prng
 from exumi_jax.models.diffusion import CosineSchedule, DenoiserMLP, DiffusionConfig, ddim_sample
 from exumi_jax.models.fusion import FusionConfig, FusionTransformer
 from exumi_jax.models.layers import scan_frames
+from exumi_jax.models.prng import conv_kernel_init
 from exumi_jax.models.vae import VAE, VAEConfig, kl_divergence
 
 __all__ = ["TPPArchitecture", "TPPConfig", "TPP", "RGBEncoder", "TargetStats"]
@@ -144,7 +146,17 @@ class RGBEncoder(nnx.Module):
         chans = [width, 2 * width, 4 * width, 4 * width]
         convs, c = [], 3
         for co in chans:
-            convs.append(nnx.Conv(c, co, (3, 3), strides=(2, 2), rngs=rngs, dtype=dtype))
+            convs.append(
+                nnx.Conv(
+                    c,
+                    co,
+                    (3, 3),
+                    strides=(2, 2),
+                    kernel_init=conv_kernel_init,
+                    rngs=rngs,
+                    dtype=dtype,
+                )
+            )
             c = co
         self.convs = nnx.List(convs)
         self.proj = nnx.Linear(c, out, rngs=rngs, dtype=dtype)
@@ -169,7 +181,7 @@ class TPP(nnx.Module):
         d = cfg.fusion.width
         self.vae = VAE(cfg.vae, rngs=rngs, dtype=dtype)
         self.rgb = RGBEncoder(cfg.rgb_width, d, rngs=rngs, dtype=dtype)
-        self.null_rgb = nnx.Param(0.02 * jax.random.normal(rngs.params(), (d,)))
+        self.null_rgb = nnx.Param(0.02 * prng.normal(rngs.params(), (d,)))
         self.fusion = FusionTransformer(
             self.token_dim,
             self.tokens_per_frame,
@@ -306,7 +318,7 @@ class TPP(nnx.Module):
         cond = self._condition(self.to_tokens(mean_h), batch, k_mask)
         b = x0.shape[0]
         t = jax.random.randint(k_t, (b,), 0, cfg.diffusion.train_steps)
-        noise = jax.random.normal(k_noise, x0.shape)
+        noise = prng.normal(k_noise, x0.shape)
         x_t = self.schedule.q_sample(x0, t, noise)
         out = self.head(x_t, t, cond)
         pred_type = cfg.diffusion.prediction

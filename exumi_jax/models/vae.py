@@ -14,6 +14,9 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
+from exumi_jax.models import prng
+from exumi_jax.models.prng import conv_kernel_init
+
 __all__ = ["VAEConfig", "VAE", "kl_divergence"]
 
 
@@ -55,10 +58,18 @@ def _groups(c: int) -> int:
 class ResBlock(nnx.Module):
     def __init__(self, c_in: int, c_out: int, *, rngs: nnx.Rngs, dtype=None):
         self.n1 = nnx.GroupNorm(c_in, num_groups=_groups(c_in), rngs=rngs)
-        self.c1 = nnx.Conv(c_in, c_out, (3, 3), rngs=rngs, dtype=dtype)
+        self.c1 = nnx.Conv(
+            c_in, c_out, (3, 3), kernel_init=conv_kernel_init, rngs=rngs, dtype=dtype
+        )
         self.n2 = nnx.GroupNorm(c_out, num_groups=_groups(c_out), rngs=rngs)
-        self.c2 = nnx.Conv(c_out, c_out, (3, 3), rngs=rngs, dtype=dtype)
-        self.skip = nnx.Conv(c_in, c_out, (1, 1), rngs=rngs, dtype=dtype) if c_in != c_out else None
+        self.c2 = nnx.Conv(
+            c_out, c_out, (3, 3), kernel_init=conv_kernel_init, rngs=rngs, dtype=dtype
+        )
+        self.skip = (
+            nnx.Conv(c_in, c_out, (1, 1), kernel_init=conv_kernel_init, rngs=rngs, dtype=dtype)
+            if c_in != c_out
+            else None
+        )
 
     def __call__(self, x):
         h = self.c1(jax.nn.silu(self.n1(x)))
@@ -81,7 +92,15 @@ def _levels(chans: list[int], blocks: int, stride: int, *, rngs: nnx.Rngs, dtype
         between.append(
             None
             if last
-            else nnx.Conv(c, c, (3, 3), strides=(stride, stride), rngs=rngs, dtype=dtype)
+            else nnx.Conv(
+                c,
+                c,
+                (3, 3),
+                strides=(stride, stride),
+                kernel_init=conv_kernel_init,
+                rngs=rngs,
+                dtype=dtype,
+            )
         )
     return nnx.List(levels), nnx.List(between), c
 
@@ -89,11 +108,15 @@ def _levels(chans: list[int], blocks: int, stride: int, *, rngs: nnx.Rngs, dtype
 class Encoder(nnx.Module):
     def __init__(self, cfg: VAEConfig, *, rngs: nnx.Rngs, dtype=None):
         chans = [cfg.base_channels * m for m in cfg.channel_mult]
-        self.stem = nnx.Conv(3, chans[0], (3, 3), rngs=rngs, dtype=dtype)
+        self.stem = nnx.Conv(
+            3, chans[0], (3, 3), kernel_init=conv_kernel_init, rngs=rngs, dtype=dtype
+        )
         self.blocks, self.downs, c = _levels(chans, cfg.blocks, 2, rngs=rngs, dtype=dtype)
         self.mid = ResBlock(c, c, rngs=rngs, dtype=dtype)
         self.norm = nnx.GroupNorm(c, num_groups=_groups(c), rngs=rngs)
-        self.out = nnx.Conv(c, 2 * cfg.latent_channels, (3, 3), rngs=rngs, dtype=dtype)
+        self.out = nnx.Conv(
+            c, 2 * cfg.latent_channels, (3, 3), kernel_init=conv_kernel_init, rngs=rngs, dtype=dtype
+        )
 
     def __call__(self, x):
         h = self.stem(x)
@@ -110,11 +133,13 @@ class Decoder(nnx.Module):
     def __init__(self, cfg: VAEConfig, *, rngs: nnx.Rngs, dtype=None):
         chans = [cfg.base_channels * m for m in cfg.channel_mult][::-1]
         c = chans[0]
-        self.stem = nnx.Conv(cfg.latent_channels, c, (3, 3), rngs=rngs, dtype=dtype)
+        self.stem = nnx.Conv(
+            cfg.latent_channels, c, (3, 3), kernel_init=conv_kernel_init, rngs=rngs, dtype=dtype
+        )
         self.mid = ResBlock(c, c, rngs=rngs, dtype=dtype)
         self.blocks, self.ups, c = _levels(chans, cfg.blocks, 1, rngs=rngs, dtype=dtype)
         self.norm = nnx.GroupNorm(c, num_groups=_groups(c), rngs=rngs)
-        self.out = nnx.Conv(c, 3, (3, 3), rngs=rngs, dtype=dtype)
+        self.out = nnx.Conv(c, 3, (3, 3), kernel_init=conv_kernel_init, rngs=rngs, dtype=dtype)
 
     def __call__(self, z):
         h = self.mid(self.stem(z))
@@ -152,4 +177,4 @@ class VAE(nnx.Module):
 
     @staticmethod
     def sample(mean: jax.Array, logvar: jax.Array, key: jax.Array) -> jax.Array:
-        return mean + jnp.exp(0.5 * logvar) * jax.random.normal(key, mean.shape, mean.dtype)
+        return mean + jnp.exp(0.5 * logvar) * prng.normal(key, mean.shape, mean.dtype)

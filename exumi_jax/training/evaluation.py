@@ -35,6 +35,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from exumi_jax.training.distributed import local_rows, sum_over_processes
+
 __all__ = ["persistence", "ErrorAccumulator", "evaluate_predictions", "beats_persistence_line"]
 
 
@@ -67,6 +69,29 @@ class ErrorAccumulator:
         self._sum_sq += np.square(flat).sum(axis=0)
         self._frames += len(flat)
         self.n += len(true)
+
+    def reduce_over_processes(self, names: list[str]) -> None:
+        """Every process's sums added up (each process evaluated its rows of the batches), so
+        all get the metrics of the whole validation set. ``names``: the error sums every
+        process has, in the same order (a process whose rows were all padding has none)."""
+        if self._sum is None:
+            raise RuntimeError(
+                "this process evaluated no chunk: give the validation set at least one chunk "
+                "per process"
+            )
+        tree = {
+            "se": [
+                np.asarray(self.se.get(n, np.zeros(len(next(iter(self.se.values()))))))
+                for n in names
+            ],
+            "counts": np.array([self.n, self._frames], np.float64),
+            "sum": self._sum,
+            "sum_sq": self._sum_sq,
+        }
+        tree = sum_over_processes(tree)
+        self.se = dict(zip(names, tree["se"], strict=True))
+        self.n, self._frames = (int(round(float(c))) for c in tree["counts"])
+        self._sum, self._sum_sq = tree["sum"], tree["sum_sq"]
 
     def metrics(self, prefix: str = "val/") -> dict[str, Any]:
         if self.n == 0:
@@ -109,7 +134,7 @@ def evaluate_predictions(
         }
         if sample is not None:
             preds["mse_sample"] = sample(params, batch, k)
-        preds = {name: np.asarray(p) for name, p in preds.items()}
+        preds = {name: local_rows(p) for name, p in preds.items()}  # this process's rows
         true = np.asarray(host["tactile_future"])
         history = np.asarray(host["tactile_history"])
         if "valid" in host:  # padding rows of the last val batch count in no metric
@@ -125,6 +150,8 @@ def evaluate_predictions(
         acc.add("mse_persistence", persistence(history, true.shape[1]), true)
         if panel is None:
             panel = (pred, true, history)
+    if jax.process_count() > 1:
+        acc.reduce_over_processes(["mse_persistence", *preds])
     return acc.metrics(), panel
 
 

@@ -67,12 +67,18 @@ class MetricsLogger:
         wandb_mode: str = "offline",
         config: dict | None = None,
         project: str = "exumi_jax",
+        write: bool = True,
     ):
+        """``write=False`` (the processes other than 0 of a group): rows are checked (a
+        non-finite metric still raises on every process) but not written nor sent."""
         self.path = Path(run_dir) / "metrics.jsonl"
-        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.write = write
         self.run = None
         if wandb_mode not in ("offline", "online", "disabled"):
             raise ValueError(f"wandb mode must be offline, online or disabled, got {wandb_mode!r}")
+        if not write:
+            return
+        self.path.parent.mkdir(parents=True, exist_ok=True)
         if wandb_mode != "disabled":
             import wandb
 
@@ -99,6 +105,8 @@ class MetricsLogger:
                 flat[k] = row[k]
             else:
                 flat.update({f"{k}/{i + 1}": x for i, x in enumerate(values)})
+        if not self.write:
+            return
         with self.path.open("a") as f:
             f.write(json.dumps(row) + "\n")
         if self.run is not None:

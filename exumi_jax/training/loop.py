@@ -31,12 +31,19 @@ import jax.numpy as jnp
 from flax import nnx
 from tqdm import tqdm
 
+from exumi_jax.training import distributed
 from exumi_jax.training.checkpoint import Checkpointer
 from exumi_jax.training.config import TrainerConfig
 from exumi_jax.training.logger import MetricsLogger, save_panel
 from exumi_jax.training.memory import release_host_memory
 from exumi_jax.training.model import frozen
-from exumi_jax.training.run_dir import RunDirLock, check_resume, set_aside_metrics, trim_metrics
+from exumi_jax.training.run_dir import (
+    ResumeMismatch,
+    RunDirLock,
+    check_resume,
+    set_aside_metrics,
+    trim_metrics,
+)
 from exumi_jax.training.state import init_state, lr_schedule, make_optimizer
 from exumi_jax.training.step import (
     ModelBinder,
@@ -112,7 +119,7 @@ def train(
     checkpoint restores.
     """
     if job.distributed:
-        jax.distributed.initialize()
+        distributed.initialize()  # before the first computation
     run_dir = Path(job.run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     lock = RunDirLock(run_dir)
@@ -138,6 +145,22 @@ def _saved_config(ckpt: Checkpointer, run_dir: Path) -> tuple[int | None, dict, 
     path = run_dir / "config.json"
     config = json.loads(path.read_text()) if path.exists() else {}
     return ckpt.latest_step(), config, None
+
+
+def _check_processes(ckpt: Checkpointer, run_dir: Path) -> None:
+    """A run resumes with as many processes as wrote its newest checkpoint: each process's
+    data iterator is saved on its own (checkpoints of earlier versions: one process)."""
+    found = ckpt.latest_meta()
+    if found is None:
+        return
+    step, meta = found
+    wrote = int(meta.get("processes", 1))
+    if wrote != jax.process_count():
+        raise ResumeMismatch(
+            f"{run_dir}: checkpoint {step} was written by {wrote} JAX process(es), this run has "
+            f"{jax.process_count()}: resume it with {wrote} (every process's data iterator is "
+            "saved on its own), or start a new run_dir"
+        )
 
 
 def _train(
@@ -182,7 +205,8 @@ def _train(
 
     # ---------------------------------------------------------------- resume
     data_it = iter(data.loader)
-    meta = {"config": config, "data_path": data.path, **data.meta}
+    meta = {"config": config, "data_path": data.path, "processes": jax.process_count(), **data.meta}
+    _check_processes(ckpt, run_dir)
     restored = ckpt.restore(state, data_it)
     if restored is not None:
         step0, state, old_meta = restored
@@ -201,7 +225,7 @@ def _train(
         (run_dir / "config.json").write_text(json.dumps(config, indent=2))
 
     # ---------------------------------------------------------------- train loop
-    logger = MetricsLogger(run_dir, job.wandb, config=config)
+    logger = MetricsLogger(run_dir, job.wandb, config=config, write=primary)
     eval_key = jax.random.fold_in(jax.random.wrap_key_data(jnp.asarray(state["rng"])), 0x5EED)
     last_train, last_eval = {}, {}
     step = int(state["step"])
@@ -222,7 +246,7 @@ def _train(
             n_log += 1
             bar.update(1)
             if step % tr.log_every == 0 or step == tr.max_steps:
-                metrics = jax.device_get(metrics)
+                metrics = distributed.host_value(metrics)
                 dt = time.perf_counter() - t_log
                 last_train = {
                     f"train/{k}": float(v) for k, v in metrics.items() if k != "grad_norm"
@@ -243,7 +267,7 @@ def _train(
                 )  # fmt: skip
                 if last_eval:
                     logger.log(step, last_eval)
-                if panel is not None:
+                if panel is not None and primary:
                     png = save_panel(run_dir / "panels" / f"step_{step:07d}.png", *panel)
                     logger.image(step, "val/panel", png)
             if step % tr.checkpoint_every == 0 or step in (tr.max_steps, end):

@@ -32,6 +32,7 @@ import numpy as np
 from exumi_jax.batch import TACTILE_HISTORY
 from exumi_jax.models.byol import target_update
 from exumi_jax.training.config import PretrainConfig
+from exumi_jax.training.distributed import host_value, local_rows, sum_over_processes
 from exumi_jax.training.evaluation import beats_persistence_line, evaluate_predictions
 from exumi_jax.training.step import ModelBinder, make_predict
 
@@ -75,27 +76,34 @@ def _byol_evaluator(bind: ModelBinder, cfg: PretrainConfig) -> Evaluator:
         return loss, feats
 
     def evaluate(params, batches, key, max_batches):
-        losses, weights, feats = [], [], []
+        # sums over this process's valid rows, added up over the processes: loss (a batch
+        # mean, weighted by the batch's valid rows: padding is only in the last batch), and
+        # the feature moments for their spread
+        tot = {"loss": 0.0, "n": 0.0, "frames": 0.0, "f": 0.0, "f2": 0.0}
         for b, (host, batch) in enumerate(batches):
             if max_batches is not None and b >= max_batches:
                 break
             loss, f = stats(params, batch, jax.random.fold_in(key, b))
-            f = np.asarray(f).reshape(len(host[TACTILE_HISTORY]), -1, f.shape[-1])
+            f = local_rows(f).reshape(len(host[TACTILE_HISTORY]), -1, f.shape[-1])
             keep = np.asarray(host.get("valid", np.ones(len(f), bool)), bool)
             if not keep.any():
                 continue
-            # the loss is a batch mean; padding rows are few and only in the last batch, so
-            # the batch's loss is weighted by its valid rows (an approximation there only)
-            losses.append(float(loss))
-            weights.append(int(keep.sum()))
-            feats.append(f[keep].reshape(-1, f.shape[-1]))
-        if not feats:
+            f = f[keep].reshape(-1, f.shape[-1]).astype(np.float64)
+            tot["loss"] += float(host_value(loss)) * int(keep.sum())
+            tot["n"] += int(keep.sum())
+            tot["frames"] += len(f)
+            tot["f"] = tot["f"] + f.sum(axis=0)
+            tot["f2"] = tot["f2"] + np.square(f).sum(axis=0)
+        if jax.process_count() > 1:
+            tot = sum_over_processes(tot)
+        if not tot["n"]:
             return {}, None
-        all_feats = np.concatenate(feats)
+        mean = np.asarray(tot["f"]) / tot["frames"]
+        var = np.maximum(np.asarray(tot["f2"]) / tot["frames"] - mean**2, 0.0)
         return {
-            "val/byol_loss": float(np.average(losses, weights=weights)),
-            "val/feature_std": float(np.mean(np.std(all_feats, axis=0))),
-            "val/chunks": float(sum(weights)),
+            "val/byol_loss": float(tot["loss"] / tot["n"]),
+            "val/feature_std": float(np.mean(np.sqrt(var))),
+            "val/chunks": float(tot["n"]),
         }, None
 
     return evaluate

@@ -38,6 +38,12 @@ from exumi_jax.sim.tasks import TASKS, TaskConfig
 from exumi_jax.sim.tasks.demos import collect_demos
 from exumi_jax.training import loop
 from exumi_jax.training.config import PretrainConfig, TrainerConfig
+from exumi_jax.training.distributed import (
+    host_value,
+    local_rows,
+    process_batch_size,
+    sum_over_processes,
+)
 from exumi_jax.training.model import build_model, checkpoint_step, load_run, restore_ema
 from exumi_jax.training.step import ModelBinder
 
@@ -141,19 +147,21 @@ def _evaluator(bind: ModelBinder, mean_chunk: np.ndarray):
         return loss, err, base
 
     def evaluate(params, batches, key, max_batches):
-        rows = {"val/loss": [], "val/action_mse": [], "val/action_mse_mean_chunk": []}
-        weights = []
+        # sums over this process's valid rows, added up over the processes
+        tot = {"val/loss": 0.0, "val/action_mse": 0.0, "val/action_mse_mean_chunk": 0.0}
+        n = 0.0
         for b, (host, batch) in enumerate(batches):
             if max_batches is not None and b >= max_batches:
                 break
-            loss, err, base = jax.device_get(stats(params, batch, jax.random.fold_in(key, b)))
+            loss, err, base = stats(params, batch, jax.random.fold_in(key, b))
             valid = np.asarray(host["valid"], bool)
-            rows["val/loss"].append(float(loss) * valid.sum())
-            rows["val/action_mse"].append(float(err[valid].sum()))
-            rows["val/action_mse_mean_chunk"].append(float(base[valid].sum()))
-            weights.append(int(valid.sum()))
-        n = max(sum(weights), 1)
-        return {k: sum(v) / n for k, v in rows.items()}, None
+            tot["val/loss"] += float(host_value(loss)) * valid.sum()
+            tot["val/action_mse"] += float(local_rows(err)[valid].sum())
+            tot["val/action_mse_mean_chunk"] += float(local_rows(base)[valid].sum())
+            n += int(valid.sum())
+        if jax.process_count() > 1:
+            tot, n = sum_over_processes((tot, n))
+        return {k: float(v) / max(float(n), 1.0) for k, v in tot.items()}, None
 
     return evaluate
 
@@ -196,10 +204,12 @@ def run(
         tr = cfg.trainer
         val = None
         if source.has_split("val"):
-            val = source.loader("val", -(-min(tr.batch_size, 64) // n_dev) * n_dev)
+            val_bs = -(-min(tr.batch_size, 64) // n_dev) * n_dev  # global
+            val = source.loader("val", process_batch_size(val_bs))
         return loop.Data(
             path=str(demos),
-            loader=source.loader("train", tr.batch_size, tr.num_workers),
+            # trainer.batch_size is the global batch: each process loads its share
+            loader=source.loader("train", process_batch_size(tr.batch_size), tr.num_workers),
             val_loader=val,
             meta={
                 "action_stats": info["action_stats"],

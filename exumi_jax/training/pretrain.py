@@ -18,12 +18,11 @@ from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
-import jax
-
 from exumi_jax.data.pipeline import ChunkSource
 from exumi_jax.sim.default_dataset import resolve_dataset
 from exumi_jax.training import loop
 from exumi_jax.training.config import PretrainConfig, model_pipeline
+from exumi_jax.training.distributed import process_batch_size
 from exumi_jax.training.methods import get_method
 from exumi_jax.training.model import build_model
 
@@ -36,16 +35,17 @@ def _data(cfg: PretrainConfig, progress: bool, n_dev: int) -> loop.Data:
     pipe = model_pipeline(cfg)
     source = ChunkSource(data_path, pipe, tr.seed)  # opened once; each split indexed once
     info = source.info("train")
-    loader = source.loader("train", tr.batch_size, tr.num_workers)
+    # trainer.batch_size is the global batch: each process loads its share
+    loader = source.loader("train", process_batch_size(tr.batch_size), tr.num_workers)
     val_loader = None
     if source.has_split("val"):
         # the fixed validation set (the same for every trainer.seed); its last batch is padded
         # (rows with valid=False count in no metric), so a whole number of devices always works
         val = source.info("val")
         n_val = val["samples_per_epoch"]
-        val_bs = -(-min(tr.batch_size, n_val) // n_dev) * n_dev
-        val_loader = source.loader("val", val_bs)
-        n_batches = -(-n_val // (val_bs * jax.process_count()))  # per process
+        val_bs = -(-min(tr.batch_size, n_val) // n_dev) * n_dev  # global
+        val_loader = source.loader("val", process_batch_size(val_bs))
+        n_batches = -(-n_val // val_bs)
         print(
             f"validation: {n_val} fixed chunks of {val['episodes']} episodes "
             f"(pipeline.split_seed {pipe.split_seed}), {n_batches} batches of {val_bs}; "

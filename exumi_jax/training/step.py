@@ -19,6 +19,7 @@ from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
 from exumi_jax.batch import TPP_KEYS
+from exumi_jax.training.distributed import global_batch
 from exumi_jax.training.state import ema_update, set_running_stats, step_key
 
 __all__ = [
@@ -49,21 +50,33 @@ def make_mesh(num_devices: int | None = None) -> Mesh:
 
 
 def replicate(tree: Any, mesh: Mesh) -> Any:
-    return jax.device_put(tree, NamedSharding(mesh, P()))
+    """``tree`` replicated on every device of ``mesh`` (of every process: each passes the same
+    values, as after the same seeded init or the same checkpoint)."""
+    sharding = NamedSharding(mesh, P())
+    if jax.process_count() == 1:
+        return jax.device_put(tree, sharding)
+
+    def one(x):
+        host = np.asarray(x)
+        return jax.make_array_from_callback(host.shape, sharding, lambda idx: host[idx])
+
+    return jax.tree.map(one, tree)
 
 
 def shard_batch(
     batch: dict[str, np.ndarray], mesh: Mesh, keys: Sequence[str] = TPP_KEYS
 ) -> dict[str, jax.Array]:
-    """The model's inputs (``keys``: its ``batch_keys``) of a host batch, sharded over the
-    ``data`` axis (batch % devices == 0); the pipeline's bookkeeping keys stay on the host."""
-    n = mesh.devices.size
+    """The model's inputs (``keys``: its ``batch_keys``) of this process's host batch, as global
+    arrays sharded over the ``data`` axis (every process's rows, in process order; the local
+    batch % local devices == 0); the pipeline's bookkeeping keys stay on the host."""
+    n = len(mesh.local_devices)
+    sharding = NamedSharding(mesh, P("data"))
     out = {}
     for k in keys:
         v = np.asarray(batch[k])
         if v.shape[0] % n:
             raise ValueError(f"batch size {v.shape[0]} is not divisible by {n} devices")
-        out[k] = jax.device_put(v, NamedSharding(mesh, P("data")))
+        out[k] = global_batch(v, sharding)
     return out
 
 

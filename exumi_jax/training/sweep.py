@@ -13,7 +13,10 @@ MSE table, only in the probe table. ``probes=true`` probes every run's encoder
 run's final step is not redone.
 
 Each (ablation, seed) trains in ``out/runs/<ablation>_seed<seed>``; ``wall_s`` is the time
-sweeps spent on it, summed over interrupted and resumed invocations. A run whose last eval row
+sweeps spent on it, summed over interrupted and resumed invocations. ``parallel=N`` trains N
+runs at once, each in its own spawned process pinned to its share of the cores (one core each
+on a 2-core machine, where two single-threaded XLA:CPU processes train 1.18x the samples/s of
+one process on both cores), with the run's output in ``<run dir>/train.log``. A run whose last eval row
 is at ``trainer.max_steps`` is finished and not rerun; any other existing run dir is resumed
 from its checkpoints (``run`` does that). Results are read from each run's ``metrics.jsonl``
 (its last eval row), never from what a run printed. The baselines (persistence, mean frame) are
@@ -25,7 +28,13 @@ the seed or the ablation), and a sweep whose runs disagree on them is an error.
 from __future__ import annotations
 
 import json
+import multiprocessing
+import os
+import signal
+import sys
 import time
+import traceback
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -53,6 +62,8 @@ __all__ = [
     "last_eval",
     "run_sweep",
     "run_probes",
+    "core_groups",
+    "persistent_compile_cache",
 ]
 
 # the paper's table "tpp-mse", in its order
@@ -86,6 +97,7 @@ class SweepConfig:
     byol: BYOLConfig = field(default_factory=BYOLConfig)
     probes: bool = False  # probe every run's encoder and a random-init floor per seed
     probe_train_chunks: int = 2048
+    parallel: int = 1  # runs trained at once, each in a process pinned to its share of cores
     wandb: str = "disabled"  # offline | online | disabled, for every run
     progress: bool = True
 
@@ -108,6 +120,8 @@ class SweepConfig:
             p.append(f"wandb must be offline, online or disabled, got {self.wandb!r}")
         if unknown := [b for b in self.baselines if b not in BASELINES]:
             p.append(f"baselines can be {list(BASELINES)}, got {unknown}")
+        if self.parallel < 1:
+            p.append(f"parallel must be >= 1, got {self.parallel}")
         if self.probe_train_chunks < 1:
             p.append(f"probe_train_chunks must be >= 1, got {self.probe_train_chunks}")
         if p:
@@ -160,39 +174,171 @@ def _save_state(run_dir: Path, state: dict[str, Any]) -> None:
 
 
 def run_sweep(cfg: SweepConfig, train=None) -> list[dict[str, Any]]:
-    """Train every (ablation or baseline, seed) not finished yet, one after another; returns one
-    result row per TPP run (see :func:`result_row`; the baselines have no MSE). ``train``: the
-    training function (default :func:`exumi_jax.training.pretrain.run`), for tests."""
+    """Train every (ablation or baseline, seed) not finished yet, one after another or
+    ``cfg.parallel`` at a time; returns one result row per TPP run (see :func:`result_row`; the
+    baselines have no MSE). ``train``: the training function (default
+    :func:`exumi_jax.training.pretrain.run`; picklable where ``cfg.parallel > 1``), for tests."""
     if train is None:
         from exumi_jax.training.pretrain import run as train
     steps = cfg.trainer.max_steps
-    rows = []
     jobs = [(a, s) for a in [*cfg.ablations, *cfg.baselines] for s in cfg.seeds]
-    for i, (ablation, seed) in enumerate(jobs):
-        run_dir = run_dir_of(cfg, ablation, seed)
-        state = _sweep_state(run_dir)
+    todo = []
+    for i, (name, seed) in enumerate(jobs):
+        run_dir = run_dir_of(cfg, name, seed)
         ev = last_eval(run_dir)
-        tag = f"[{i + 1}/{len(jobs)}] {ablation} seed {seed}"
+        tag = f"[{i + 1}/{len(jobs)}] {name} seed {seed}"
         if ev is not None and ev["step"] == steps:
             print(f"{tag}: finished before, not rerun ({run_dir})")
         else:
-            print(f"{tag}: training {steps} steps in {run_dir}", flush=True)
-            t0 = time.perf_counter()
-            try:
-                train(run_config(cfg, ablation, seed), progress=cfg.progress)
-            finally:  # an interrupted run keeps the time it spent, and resumes next time
-                state["wall_s"] = state.get("wall_s", 0.0) + time.perf_counter() - t0
-                _save_state(run_dir, state)
-            ev = last_eval(run_dir)
+            todo.append((tag, run_config(cfg, name, seed)))
+    if cfg.parallel > 1 and len(todo) > 1:
+        # seed-major, so the runs at work together are different ablations and every later seed
+        # finds its programs in the compile cache
+        order = {s: i for i, s in enumerate(cfg.seeds)}
+        todo.sort(key=lambda job: order[job[1].trainer.seed])
+        _train_parallel(cfg, todo, train)
+    else:
+        for tag, pcfg in todo:
+            print(f"{tag}: training {steps} steps in {pcfg.run_dir}", flush=True)
+            _train_one(pcfg, train, cfg.progress)
+    rows = []
+    for name, seed in jobs:
+        run_dir = run_dir_of(cfg, name, seed)
+        ev = last_eval(run_dir)
         if ev is None:
             raise RuntimeError(
                 f"{run_dir}: no eval row in metrics.jsonl; the data has no validation split "
                 "(see pipeline.val_every), so the sweep has nothing to compare"
             )
-        if ablation not in BASELINES:
-            rows.append(result_row(ablation, seed, ev, state, run_dir))
+        if name not in BASELINES:
+            rows.append(result_row(name, seed, ev, _sweep_state(run_dir), run_dir))
     _check_same_baselines(rows)
     return rows
+
+
+def _train_one(pcfg: PretrainConfig, train, progress: bool) -> float:
+    """Train one run; its ``sweep.json`` gains the seconds spent, also when interrupted (it
+    resumes next time). Returns those seconds."""
+    run_dir = Path(pcfg.run_dir)
+    state = _sweep_state(run_dir)
+    t0 = time.perf_counter()
+    try:
+        train(pcfg, progress=progress)
+    finally:
+        spent = time.perf_counter() - t0
+        state["wall_s"] = state.get("wall_s", 0.0) + spent
+        _save_state(run_dir, state)
+    return spent
+
+
+# ---------------------------------------------------------------------- parallel runs
+def core_groups(n: int, cores: list[int] | None = None) -> list[list[int]]:
+    """``n`` disjoint, contiguous, near-equal groups of the cores this process may use."""
+    cores = sorted(os.sched_getaffinity(0) if cores is None else cores)
+    if n > len(cores):
+        raise ValueError(
+            f"parallel={n}, but this process may run on {len(cores)} core(s) {cores}: "
+            "at most one run per core"
+        )
+    return [g.tolist() for g in np.array_split(np.array(cores), n)]
+
+
+def persistent_compile_cache() -> None:
+    """Keep compiled programs on disk: every seed of an ablation (and a resumed run) compiles
+    the same programs, which on 2 cores costs about 30 s a run. A cache the user configured
+    (``JAX_COMPILATION_CACHE_DIR``) wins; this one is ``$EXUMI_CACHE/xla``."""
+    import jax
+
+    from exumi_jax.data.stats import cache_root
+
+    if not jax.config.jax_compilation_cache_dir:
+        jax.config.update("jax_compilation_cache_dir", str(cache_root() / "xla"))
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+
+
+def _worker_init(groups) -> None:
+    """Runs first in each spawned worker, before its first computation: take a core group,
+    pin to it, and on one core run XLA:CPU single-threaded (XLA reads ``XLA_FLAGS`` when the
+    backend starts)."""
+    from exumi_jax.xla_flags import ONE_CORE, add_flags
+
+    cores = groups.get()
+    os.sched_setaffinity(0, cores)
+    if len(cores) == 1:
+        add_flags(ONE_CORE)
+    persistent_compile_cache()
+
+
+def _worker_train(pcfg: PretrainConfig, train) -> float:
+    """One run in a worker, its stdout and stderr (Python's and XLA's) in ``train.log``."""
+    run_dir = Path(pcfg.run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    saved = [os.dup(1), os.dup(2)]
+    with (run_dir / "train.log").open("a") as log:
+        for fd in (1, 2):
+            os.dup2(log.fileno(), fd)
+        try:
+            return _train_one(pcfg, train, progress=False)
+        except BaseException:
+            traceback.print_exc()  # into the log the parent names
+            raise
+        finally:
+            sys.stdout.flush()
+            sys.stderr.flush()
+            for fd, old in zip((1, 2), saved, strict=True):
+                os.dup2(old, fd)
+                os.close(old)
+
+
+def _train_parallel(cfg: SweepConfig, todo: list[tuple[str, PretrainConfig]], train) -> None:
+    """Train ``todo`` (tag, config) ``cfg.parallel`` at a time in spawned workers with ``train``
+    (picklable: a module-level function); every run is tried, and the failed ones are named
+    (with their logs) in one RuntimeError at the end."""
+    from exumi_jax.sim.default_dataset import resolve_dataset
+
+    groups = core_groups(cfg.parallel)
+    resolve_dataset(cfg.data, progress=cfg.progress)  # generated once, before the workers start
+    ctx = multiprocessing.get_context("spawn")  # a fresh process: XLA_FLAGS still apply
+    queue = ctx.Queue()
+    for g in groups:
+        queue.put(g)
+    print(
+        f"training {len(todo)} runs, {cfg.parallel} at a time on cores {groups}; "
+        "each run's output goes to <run dir>/train.log",
+        flush=True,
+    )
+    failed = []
+    pool = ProcessPoolExecutor(
+        cfg.parallel, mp_context=ctx, initializer=_worker_init, initargs=(queue,)
+    )
+    futures = {}
+    try:
+        futures = {pool.submit(_worker_train, pcfg, train): (tag, pcfg) for tag, pcfg in todo}
+        for fut in as_completed(futures):
+            tag, pcfg = futures[fut]
+            log = Path(pcfg.run_dir) / "train.log"
+            try:
+                spent = fut.result()
+            except Exception as err:  # noqa: BLE001 - reported below with its log
+                failed.append(f"{tag} ({type(err).__name__}: {err}; log {log})")
+                print(f"{tag}: FAILED, see {log}", flush=True)
+                continue
+            ev = last_eval(pcfg.run_dir) or {}
+            mse = f", val/mse {ev['val/mse']:.5f}" if "val/mse" in ev else ""
+            print(f"{tag}: trained in {spent:.0f} s{mse} ({pcfg.run_dir})", flush=True)
+    except BaseException:
+        # Ctrl-C (or a worker's KeyboardInterrupt): start no queued run, let the running ones
+        # stop as an interrupted serial run does (they resume next time), then re-raise
+        for fut in futures:
+            fut.cancel()
+        for child in multiprocessing.active_children():
+            if child.pid is not None:
+                os.kill(child.pid, signal.SIGINT)
+        raise
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
+    if failed:
+        raise RuntimeError(f"{len(failed)} of {len(todo)} runs failed: " + "; ".join(failed))
 
 
 def result_row(
