@@ -326,12 +326,7 @@ class ChunkSource:
         if batch_size < 1:
             raise ValueError("batch_size must be >= 1")
         sampler = self.sampler(split)
-        if shard_index is None or shard_count is None:
-            import jax
-
-            shard_index, shard_count = jax.process_index(), jax.process_count()
-        if not 0 <= shard_index < shard_count:
-            raise ValueError(f"shard_index {shard_index} not in [0, {shard_count})")
+        shard_index, shard_count = process_shard(shard_index, shard_count)
         if split == "train":
             ds = grain.MapDataset.range(sampler.epoch_len)
             ds = ds.repeat(num_epochs) if num_epochs != 1 else ds
@@ -354,6 +349,18 @@ class ChunkSource:
                 )
             )
         return it
+
+
+def process_shard(shard_index: int | None, shard_count: int | None) -> tuple[int, int]:
+    """``(shard_index, shard_count)``, by default this JAX process's ``(process_index,
+    process_count)``; ValueError for an index outside ``[0, shard_count)``."""
+    if shard_index is None or shard_count is None:
+        import jax
+
+        shard_index, shard_count = jax.process_index(), jax.process_count()
+    if not 0 <= shard_index < shard_count:
+        raise ValueError(f"shard_index {shard_index} not in [0, {shard_count})")
+    return shard_index, shard_count
 
 
 def chunk_dataset(

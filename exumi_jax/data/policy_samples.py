@@ -41,6 +41,7 @@ from exumi_jax.batch import (
     OBS_TACTILE,
 )
 from exumi_jax.data.chunks import split_episodes
+from exumi_jax.data.pipeline import process_shard
 from exumi_jax.data.stats import ActionNormalizer
 from exumi_jax.data.store import open_dataset
 
@@ -206,10 +207,7 @@ class PolicySource:
         """Batches of ``batch_size`` for this process (``shard_index`` of ``shard_count``,
         default ``jax.process_index()`` of ``jax.process_count()``): it takes every
         ``shard_count``-th batch, starting at its own, as ``ChunkSource.loader`` does."""
-        if shard_index is None or shard_count is None:
-            import jax
-
-            shard_index, shard_count = jax.process_index(), jax.process_count()
+        shard_index, shard_count = process_shard(shard_index, shard_count)
         if not self.has_split(split):
             raise ValueError(f"{self.path}: no {split} episodes (val_every {self.cfg.val_every})")
         index = self.index[split]

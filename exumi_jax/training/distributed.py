@@ -125,7 +125,8 @@ def sum_over_processes(tree: Any) -> Any:
         return tree
     from jax.experimental import multihost_utils
 
+    # float32: what the collectives carry without jax_enable_x64
     gathered = multihost_utils.process_allgather(
-        jax.tree.map(lambda a: np.asarray(a, np.float64), tree)
+        jax.tree.map(lambda a: np.asarray(a, np.float32), tree)
     )
     return jax.tree.map(lambda g: np.sum(np.asarray(g), axis=0), gathered)

@@ -72,18 +72,15 @@ class ErrorAccumulator:
 
     def reduce_over_processes(self, names: list[str]) -> None:
         """Every process's sums added up (each process evaluated its rows of the batches), so
-        all get the metrics of the whole validation set. ``names``: the error sums every
-        process has, in the same order (a process whose rows were all padding has none)."""
+        all get the metrics of the whole validation set. ``names``: the error sums, in the same
+        order on every process."""
         if self._sum is None:
             raise RuntimeError(
                 "this process evaluated no chunk: give the validation set at least one chunk "
                 "per process"
             )
         tree = {
-            "se": [
-                np.asarray(self.se.get(n, np.zeros(len(next(iter(self.se.values()))))))
-                for n in names
-            ],
+            "se": [np.asarray(self.se[n]) for n in names],
             "counts": np.array([self.n, self._frames], np.float64),
             "sum": self._sum,
             "sum_sq": self._sum_sq,
