@@ -14,6 +14,12 @@ _XLA_CACHE = tempfile.mkdtemp(prefix="exumi_test_xla_")
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", _XLA_CACHE)
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
+# The tests run a few steps of many small programs, so compiling dominates: without LLVM's
+# expensive passes the tiny TPP's train step compiles in 32 s instead of 52 and steps in 93 ms
+# instead of 49 (same loss to 6 digits; AMD EPYC, session 14). EXUMI_TEST_OPTIMIZE=1 compiles
+# as users do.
+if os.environ.get("EXUMI_TEST_OPTIMIZE", "0") != "1":
+    os.environ.setdefault("JAX_DISABLE_MOST_OPTIMIZATIONS", "1")
 from pathlib import Path  # noqa: E402
 
 import pytest  # noqa: E402

@@ -70,6 +70,44 @@ def test_samples_follow_the_umi_convention(demos):
     assert sum(int(b["valid"].sum()) for b in val) == src.info("val")["samples_per_epoch"]
 
 
+@pytest.fixture(scope="module")
+def drawer_demos(tmp_path_factory):
+    """4 pull_drawer demonstrations: the heavy drawers' squeeze is 2 steps of ~35 (peg_in_hole
+    never changes the width)."""
+    path = tmp_path_factory.mktemp("drawer") / "drawer.zarr"
+    collect_demos("pull_drawer", path, episodes=4, env_cfg=ENV, progress=False)
+    return path
+
+
+def test_width_change_weight_draws_the_squeezes_more_often(drawer_demos):
+    """Weight 1 is the uniform draw of earlier versions; weight w draws the steps whose chunk
+    changes the width w times as often as the others, as the share of such steps shows."""
+    demos = drawer_demos
+    uniform = PolicySource(demos, PolicyDataConfig(val_every=4))
+    changes = uniform.width_changes
+    n, m = len(changes), int(changes.sum())
+    assert 0 < m < n and uniform.info()["width_change_samples"] == m
+    want_idx = [int(np.random.default_rng([0, i]).integers(n)) for i in range(16)]
+    batch = next(iter(uniform.loader("train", 16)))
+    for i, k in enumerate(want_idx):  # the same stream as before the option existed
+        np.testing.assert_array_equal(
+            batch["action"][i], uniform.sample(*uniform.index["train"][k])["action"]
+        )
+    w = 6.0
+    heavy = PolicySource(demos, PolicyDataConfig(val_every=4, width_change_weight=w))
+    draws = 1024
+    batches = heavy.loader("train", 64)
+    moved = 0
+    for _, b in zip(range(draws // 64), batches, strict=False):
+        # a drawn step changes the width iff its (normalized) width actions do
+        width = heavy.action_stats.unnormalize(b["action"])[..., -1]
+        moved += int((np.abs(width).max(axis=1) > heavy.cfg.width_change_m).sum())
+    share = w * m / (w * m + n - m)
+    assert abs(moved / draws - share) < 4 * np.sqrt(share * (1 - share) / draws), (moved, share)
+    with pytest.raises(ValueError, match="width_change_weight must be >= 1"):
+        PolicyDataConfig(width_change_weight=0.5)
+
+
 def test_live_observation_matches_the_training_sample(demos):
     """The controller builds its observation from the live frames exactly as the dataset does."""
     env = make_task("peg_in_hole", ENV)

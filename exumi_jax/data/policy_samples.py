@@ -17,7 +17,8 @@ A sample is one control step ``t`` of one episode:
 Steps before the episode's start repeat its first frame and steps after its end its last (the
 gripper holds still), as Diffusion Policy pads. Episodes are split with
 :func:`~exumi_jax.data.chunks.split_episodes` (one in ``val_every`` to validation); the
-statistics come from the training episodes. Train batches draw ``(episode, t)`` uniformly from
+statistics come from the training episodes. Train batches draw ``(episode, t)`` uniformly (or
+weighted by ``PolicyDataConfig.width_change_weight``) from
 ``(seed, index)``, so grain's iterator state is the whole data state of a run.
 """
 
@@ -57,14 +58,31 @@ __all__ = [
 
 @dataclass
 class PolicyDataConfig:
-    """``val_every``: one episode in this many goes to validation; ``split_seed``: which."""
+    """``val_every``: one episode in this many goes to validation; ``split_seed``: which.
+
+    ``width_change_weight``: how much more often a training step is drawn when its action
+    chunk changes the gripper width by more than ``width_change_m`` (m) somewhere; 1 draws
+    every step equally. The reactions that make a task tactile (squeezing when the knob starts
+    to slip) are a control step or two per demonstration, swamped by the steps that only move;
+    drawing them more often is the standard remedy for rare, decisive samples. The grasps and
+    releases change the width too, so they are drawn more often as well.
+    """
 
     val_every: int = 10
     split_seed: int = 0
+    width_change_weight: float = 1.0
+    width_change_m: float = 0.0005
 
     def __post_init__(self) -> None:
         if self.val_every < 2:
             raise ValueError(f"policy data val_every must be >= 2, got {self.val_every}")
+        if not self.width_change_weight >= 1.0:
+            raise ValueError(
+                f"policy data width_change_weight must be >= 1 (1 = every step equally), got "
+                f"{self.width_change_weight}"
+            )
+        if not self.width_change_m > 0:
+            raise ValueError(f"policy data width_change_m must be > 0 m, got {self.width_change_m}")
 
 
 def pose_mats(pos: np.ndarray, rotvec: np.ndarray) -> np.ndarray:
@@ -172,6 +190,10 @@ class PolicySource:
                         np.int64).reshape(-1, 2)
             for s, ids in self.splits.items()
         }  # fmt: skip
+        # which train steps' chunks change the width (the same order as index["train"])
+        self.width_changes = np.abs(np.stack(acts)[:, :, -1]).max(axis=1) > cfg.width_change_m
+        weights = np.where(self.width_changes, cfg.width_change_weight, 1.0)
+        self._cum_weights = np.cumsum(weights) / weights.sum()
 
     def _proprio(self, e: int, t: int) -> np.ndarray:
         ep, steps = self.episodes[e], _obs_steps(t)
@@ -184,6 +206,7 @@ class PolicySource:
         return {
             "episodes": len(self.splits[split]),
             "samples_per_epoch": len(self.index[split]),
+            "width_change_samples": int(self.width_changes.sum()) if split == "train" else None,
             "action_stats": self.action_stats.to_dict(),
             "proprio_stats": self.proprio_stats.to_dict(),
         }
@@ -213,11 +236,15 @@ class PolicySource:
         index = self.index[split]
         n = len(index)
         if split == "train":
-            seed = self.seed
+            seed, cum = self.seed, self._cum_weights
+            uniform = self.cfg.width_change_weight == 1.0
 
             def draw(i: int, _: int) -> dict[str, np.ndarray]:
-                k = int(np.random.default_rng([seed, i]).integers(n))
-                return {**self.sample(*index[k]), "valid": np.bool_(True)}
+                rng = np.random.default_rng([seed, i])
+                # the uniform draw stays integers(n): the runs of earlier versions resume on
+                # exactly their sample stream
+                k = int(rng.integers(n)) if uniform else int(np.searchsorted(cum, rng.random()))
+                return {**self.sample(*index[min(k, n - 1)]), "valid": np.bool_(True)}
 
             ds = grain.MapDataset.range(n).repeat(None).map_with_index(draw)
         else:

@@ -197,7 +197,8 @@ def run(
     info = source.info("train")
     print(
         f"{demos}: {info['episodes']} train / {len(source.splits['val'])} val episodes, "
-        f"{info['samples_per_epoch']} train steps; tactile={cfg.tactile}"
+        f"{info['samples_per_epoch']} train steps ({info['width_change_samples']} change the "
+        f"width, drawn {cfg.data.width_change_weight:g}x as often); tactile={cfg.tactile}"
     )
 
     def make_data(n_dev: int) -> loop.Data:
