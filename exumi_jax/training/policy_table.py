@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from exumi_jax.data.policy_samples import PolicyDataConfig
 from exumi_jax.models.policy import PolicyConfig
 from exumi_jax.sim.default_dataset import DataConfig
 from exumi_jax.sim.tasks import TASKS, TaskConfig, make_expert, make_task
@@ -54,7 +55,8 @@ SCRIPTED = ("expert", "expert_blind", "random")
 class PolicyTableConfig:
     """``configs/policy_table.yaml``; see the module docstring. ``pretrain_trainer`` and
     ``model`` / ``data`` are the pretraining runs' (the groups of ``experiments.pretrain``);
-    ``trainer`` / ``policy`` every policy's."""
+    ``trainer`` / ``policy`` / ``policy_data`` (the episode split and the width-change
+    weighting of :class:`PolicyDataConfig`) every policy's."""
 
     out: str = "???"
     tasks: list[str] = field(default_factory=lambda: list(TASKS))
@@ -69,6 +71,7 @@ class PolicyTableConfig:
     env: TaskConfig = field(default_factory=TaskConfig)
     policy: PolicyConfig = field(default_factory=PolicyConfig)
     trainer: TrainerConfig = field(default_factory=policy_trainer)
+    policy_data: PolicyDataConfig = field(default_factory=PolicyDataConfig)
     wandb: str = "disabled"
     progress: bool = True
 
@@ -170,7 +173,8 @@ def run_table(cfg: PolicyTableConfig) -> list[dict[str, Any]]:
                     pcfg = PolicyTrainConfig(
                         task=task, tactile=tactile, encoder_checkpoint=encoders.get(tactile, ""),
                         demos=str(demos), max_demos=n, env=cfg.env, policy=cfg.policy,
-                        trainer=cfg.trainer, run_dir=str(run_dir), wandb=cfg.wandb,
+                        trainer=cfg.trainer, data=cfg.policy_data, run_dir=str(run_dir),
+                        wandb=cfg.wandb,
                     )  # fmt: skip
                     t0 = time.perf_counter()
                     try:
