@@ -4,8 +4,8 @@
 # data / model / pretrain_trainer: the TPP and BYOL pretraining on play data (the groups of
 # experiments.pretrain; model.resolution must equal env.tactile_resolution). policy / trainer:
 # every policy (exumi_jax/training/policy_train.py); policy_data: their episode split and
-# policy_data.width_change_weight (exumi_jax/data/policy_samples.py). Evaluation seeds from 1,000,000 (never a
-# demonstration's). Finished runs and evals are reused; interrupted runs resume.
+# width_change_weight (exumi_jax/data/policy_samples.py). Evaluation seeds from 1,000,000
+# (never a demonstration's). Finished runs and evals are reused; interrupted runs resume.
 defaults:
   - policy_table_schema
   - data: synthetic

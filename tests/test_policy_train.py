@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import json
 import subprocess
 import sys
@@ -98,7 +99,7 @@ def test_width_change_weight_draws_the_squeezes_more_often(drawer_demos):
     draws = 1024
     batches = heavy.loader("train", 64)
     moved = 0
-    for _, b in zip(range(draws // 64), batches, strict=False):
+    for b in itertools.islice(batches, draws // 64):
         # a drawn step changes the width iff its (normalized) width actions do
         width = heavy.action_stats.unnormalize(b["action"])[..., -1]
         moved += int((np.abs(width).max(axis=1) > heavy.cfg.width_change_m).sum())

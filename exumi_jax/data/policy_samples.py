@@ -181,9 +181,10 @@ class PolicySource:
             for e in train for t in range(len(self.episodes[e]["width"]))
         ]  # fmt: skip
         props = [self._proprio(e, t) for e in train for t in range(len(self.episodes[e]["width"]))]
-        self.action_stats = ActionNormalizer.fit(np.stack(acts))
+        acts = np.stack(acts)  # (train steps, Ta, 10)
+        self.action_stats = ActionNormalizer.fit(acts)
         # the no-learning baseline of the policy's eval: the mean normalized chunk (Ta, 10)
-        self.mean_chunk = self.action_stats.normalize(np.stack(acts)).mean(axis=0)
+        self.mean_chunk = self.action_stats.normalize(acts).mean(axis=0)
         self.proprio_stats = ActionNormalizer.fit(np.stack(props))
         self.index = {
             s: np.array([(e, t) for e in ids for t in range(len(self.episodes[e]["width"]))],
@@ -191,7 +192,7 @@ class PolicySource:
             for s, ids in self.splits.items()
         }  # fmt: skip
         # which train steps' chunks change the width (the same order as index["train"])
-        self.width_changes = np.abs(np.stack(acts)[:, :, -1]).max(axis=1) > cfg.width_change_m
+        self.width_changes = np.abs(acts[:, :, -1]).max(axis=1) > cfg.width_change_m
         weights = np.where(self.width_changes, cfg.width_change_weight, 1.0)
         self._cum_weights = np.cumsum(weights) / weights.sum()
 
