@@ -80,3 +80,38 @@ def sweep_worker_stand_in(cfg, progress: bool = True) -> None:
            "val/mse_shuffled_actions": 0.9, "val/mse_persistence": 1.0,
            "val/mse_mean_frame": 2.0, "val/chunks": 8}  # fmt: skip
     (d / "metrics.jsonl").write_text(json.dumps(row) + "\n")
+
+
+def run_notebook(name: str, params: dict, cwd: Path | None = None):
+    """Execute ``notebooks/<name>.ipynb`` end to end in a fresh ipykernel, with ``params``
+    injected after its ``parameters`` cell (as papermill does); returns the executed notebook.
+    A cell that raises fails the caller with the cell's traceback (nbclient's
+    ``CellExecutionError``)."""
+    import nbformat
+    from nbclient import NotebookClient
+
+    root = Path(__file__).resolve().parents[1]
+    nb = nbformat.read(root / "notebooks" / f"{name}.ipynb", as_version=4)
+    tagged = [i for i, c in enumerate(nb.cells) if "parameters" in c.metadata.get("tags", [])]
+    assert len(tagged) == 1, f"{name}: {len(tagged)} cells tagged 'parameters', want 1"
+    cell = nbformat.v4.new_code_cell("\n".join(f"{k} = {v!r}" for k, v in params.items()))
+    cell.metadata["tags"] = ["injected-parameters"]
+    nb.cells.insert(tagged[0] + 1, cell)
+    client = NotebookClient(
+        nb, timeout=900, kernel_name="python3", resources={"metadata": {"path": str(cwd or root)}}
+    )
+    client.execute()
+    return nb
+
+
+def notebook_outputs(nb) -> tuple[str, int]:
+    """``(all text output joined, number of PNG images)`` of an executed notebook."""
+    text, images = [], 0
+    for cell in nb.cells:
+        for out in cell.get("outputs", []):
+            if "text" in out:
+                text.append(out["text"])
+            data = out.get("data", {})
+            text += [data[k] for k in ("text/plain", "text/markdown") if k in data]
+            images += "image/png" in data
+    return "\n".join(text), images

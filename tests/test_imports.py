@@ -8,6 +8,7 @@ PACKAGE = Path(__file__).resolve().parents[1] / "exumi_jax"
 # package part -> the parts of exumi_jax it may import ("" = the package root: __version__)
 ALLOWED = {
     "geometry": set(),
+    "viz": set(),  # numpy and matplotlib only: every layer may draw
     "xla_flags": set(),
     "host_malloc": set(),
     "assets": set(),
@@ -15,8 +16,8 @@ ALLOWED = {
     "batch": set(),
     "deploy": set(),  # the robot computer's runtime: jax, numpy and the stdlib only (below)
     "hw": {"", "geometry", "hw"},
-    "data": {"geometry", "hw", "batch", "data"},
-    "sim": {"geometry", "assets", "hw", "batch", "data", "sim"},
+    "data": {"geometry", "hw", "batch", "data", "viz"},
+    "sim": {"geometry", "assets", "hw", "batch", "data", "sim", "viz"},
     "models": {"batch", "models"},  # the batch contract imports nothing
     "training": {
         "",
@@ -29,6 +30,7 @@ ALLOWED = {
         "models",
         "training",
         "sim",
+        "viz",
         "xla_flags",  # the sweep's one-core workers add their flags
     },  # fmt: skip
 }

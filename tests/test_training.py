@@ -14,7 +14,7 @@ import optax
 import orbax.checkpoint as ocp
 import pytest
 from flax import nnx
-from helpers import TINY_MODEL, tiny_train_data
+from helpers import TINY_MODEL, notebook_outputs, run_notebook, tiny_train_data
 
 from exumi_jax.cli import to_dataclass
 from exumi_jax.data.pipeline import chunk_dataset
@@ -210,6 +210,31 @@ def test_resume_continues_exactly(data, six_steps, tmp_path):
     ema, params = jax.tree.leaves(a["ema"]), jax.tree.leaves(a["params"])
     assert not all(np.allclose(x, y) for x, y in zip(ema, params, strict=True))
     assert float(optax.global_norm(a["opt_state"])) > 0
+
+
+def test_tpp_predictions_and_the_predictions_notebook(data, six_steps, tmp_path):
+    """``tpp_predictions`` reads the run's validation chunks and predicts them; the notebook
+    (``notebooks/03_tpp_predictions.ipynb``) draws them (``pytest -k notebook`` runs it)."""
+    from exumi_jax.training.analysis import tpp_predictions
+
+    run_dir = six_steps[0]
+    p = tpp_predictions(run_dir, batches=1, batch_size=5)
+    b = len(p.true)
+    assert 0 < b <= 5 and p.step == 6
+    assert (
+        p.history.shape == (b, 4, 16, 16, 3)
+        and p.pred.shape == p.pred_shuffled.shape == p.true.shape
+    )
+    pers = np.mean(np.square(p.history[:, -1:] - p.true), axis=(0, 2, 3, 4))
+    np.testing.assert_allclose(p.per_step["persistence"], pers, rtol=1e-6)
+    np.testing.assert_allclose(
+        p.per_step["model"], np.mean(np.square(p.pred - p.true), axis=(0, 2, 3, 4)), rtol=1e-6
+    )
+    assert np.isfinite(p.pred).all() and 0 <= p.pred.min() and p.pred.max() <= 1
+    nb = run_notebook("03_tpp_predictions", {"run": str(run_dir), "batches": 1}, tmp_path)
+    text, images = notebook_outputs(nb)
+    assert "at step 6: " in text and "x persistence" in text
+    assert images >= 2  # the prediction panel and the per-step curve (and curves if evaluated)
 
 
 def test_load_run_gives_the_trained_ema_model(data, six_steps, tmp_path):

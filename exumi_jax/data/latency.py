@@ -28,6 +28,7 @@ import cv2
 import numpy as np
 from tqdm.auto import tqdm
 
+from exumi_jax import viz
 from exumi_jax.data.video_meta import NoStartTime, VideoError, iter_frames
 from exumi_jax.data.video_meta import video_start as resolve_video_start
 
@@ -39,6 +40,7 @@ __all__ = [
     "track_marker",
     "estimate_latency",
     "calibrate_latency",
+    "latency_figure",
     "AXES",
 ]
 
@@ -271,36 +273,6 @@ def estimate_latency(
     return LatencyFit(d, mse, 1.0 - mse / 2.0, sign, overlap, search, evals, coarse)
 
 
-def _plot(path: Path, cam_t, cam_x, ar_t, ar_x, fit: LatencyFit) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    t0 = cam_t[0]
-    fig, axes = plt.subplots(3, 1, figsize=(10, 8))
-    for ax, d, title in (
-        (axes[0], 0.0, "before: board clock as is"),
-        (axes[1], fit.latency_s, f"after: AR shifted by latency {fit.latency_s * 1e3:.2f} ms"),
-    ):
-        sel = (ar_t - d >= cam_t[0] - 1) & (ar_t - d <= cam_t[-1] + 1)
-        ax.plot(cam_t - t0, _zscore(cam_x), ".", ms=3, label="camera (marker x)")
-        ax.plot(ar_t[sel] - d - t0, fit.sign * _zscore(ar_x[sel]), lw=1, label="AR pose")
-        ax.set_title(title)
-        ax.set_xlabel("camera time (s)")
-        ax.legend(loc="upper right")
-    g = np.array(fit.coarse["latency_s"])
-    c = np.array(fit.coarse["mse"])
-    axes[2].plot(g[c >= 0], c[c >= 0])
-    axes[2].axvline(fit.latency_s, color="r", lw=1)
-    axes[2].set_xlabel("latency (s)")
-    axes[2].set_ylabel("MSE of z-scored signals")
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-
-
 def calibrate_latency(
     video: str | os.PathLike,
     pose_time: np.ndarray,
@@ -378,9 +350,19 @@ def calibrate_latency(
     if out is not None:
         out = Path(out)
         out.parent.mkdir(parents=True, exist_ok=True)
+        # the signals the fit saw (the AR axis near the sweep only), so the fit can be drawn
+        # again later (notebooks/02_session_qa.ipynb) without re-tracking the video
+        lo, hi = fit.search_range
+        near = (ar_t >= track.times[0] + lo - 5) & (ar_t <= track.times[-1] + hi + 5)
+        trace = out.with_name(out.stem + "_trace.npz")
+        np.savez(
+            trace, cam_t=track.times, cam_x=track.x, ar_t=ar_t[near], ar_x=ar_x[near],
+            grid=np.asarray(fit.coarse["latency_s"]), cost=np.asarray(fit.coarse["mse"]),
+        )  # fmt: skip
+        result["trace"] = str(trace)
         if plot:
             png = out.with_suffix(".png")
-            _plot(png, track.times, track.x, ar_t, ar_x, fit)
+            viz.save_figure(latency_figure(result), png)
             result["plot"] = str(png)
         out.write_text(json.dumps(result, indent=2))
     if not ok:
@@ -390,3 +372,25 @@ def calibrate_latency(
             f"check the axis, that the AR app was tracking, and the plot"
         )
     return result
+
+
+def latency_figure(result: dict, folder: str | os.PathLike | None = None):
+    """The fit of a ``latency.json`` (its dict, with the ``trace`` file
+    :func:`calibrate_latency` writes beside it) as :func:`exumi_jax.viz.latency_figure`: the
+    marker track against the AR axis before and after the shift, and the cost curve.
+    ``folder``: where the JSON lies now (the trace is looked for there too, for a moved
+    session). Raises ``FileNotFoundError`` naming the trace when it is missing (a calibration
+    by an older version: run it again to get one)."""
+    name = result.get("trace", "")
+    candidates = [Path(name)] + ([Path(folder) / Path(name).name] if folder and name else [])
+    path = next((p for p in candidates if name and p.is_file()), None)
+    if path is None:
+        raise FileNotFoundError(
+            f"no fit trace {name!r} beside the latency result of {result.get('video')}: "
+            "calibrations before this version did not write one; run the calibration again"
+        )
+    t = np.load(path)
+    coarse = {"latency_s": t["grid"], "mse": t["cost"]}
+    return viz.latency_figure(
+        t["cam_t"], t["cam_x"], t["ar_t"], t["ar_x"], result["latency_s"], result["sign"], coarse
+    )

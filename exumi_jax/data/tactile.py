@@ -34,7 +34,6 @@ __all__ = [
     "depth_to_darkening",
     "contact_center",
     "combine",
-    "display_rgb",
 ]
 
 CROP_SHAPE = (345, 460)  # rows, cols of the calibrated 9DTact image
@@ -238,12 +237,3 @@ def combine(
             both, (int(out_shape[1]), int(out_shape[0])), interpolation=cv2.INTER_AREA
         )
     return both
-
-
-def display_rgb(img: np.ndarray) -> np.ndarray:
-    """3-channel tactile ``(..., H, W, 3)`` [grey, brighter, darker] -> RGB in the 9DTact style:
-    R = darker (pressed in), G = brighter (bulge), B = 0. Keeps the dtype (uint8 or [0, 1])."""
-    out = np.zeros_like(img)
-    out[..., 0] = img[..., 2]
-    out[..., 1] = img[..., 1]
-    return out

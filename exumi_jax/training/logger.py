@@ -14,48 +14,17 @@ from typing import Any
 
 import numpy as np
 
-from exumi_jax.data import tactile
+from exumi_jax import viz
 
-__all__ = ["MetricsLogger", "tactile_to_rgb", "save_panel"]
-
-
-def tactile_to_rgb(img: np.ndarray) -> np.ndarray:
-    """3-channel tactile ``(..., H, W, 3)`` in [0, 1] -> RGB: R = darker, G = brighter."""
-    return np.clip(tactile.display_rgb(img), 0, 1)
+__all__ = ["MetricsLogger", "save_panel"]
 
 
 def save_panel(
     path: Path, pred: np.ndarray, true: np.ndarray, history: np.ndarray, rows: int = 4
 ) -> Path:
-    """A PNG grid: per sample, the history, then true and predicted future frames."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    rows = min(rows, len(pred))
-    cols = history.shape[1] + 2 * pred.shape[1]
-    fig, axes = plt.subplots(rows, cols, figsize=(1.2 * cols, 1.3 * rows), squeeze=False)
-    for r in range(rows):
-        frames = list(history[r]) + list(true[r]) + list(pred[r])
-        titles = (
-            [f"h{i}" for i in range(history.shape[1])]
-            + [f"true+{i + 1}" for i in range(true.shape[1])]
-            + [f"pred+{i + 1}" for i in range(pred.shape[1])]
-        )
-        for c, (f, t) in enumerate(zip(frames, titles, strict=True)):
-            ax = axes[r, c]
-            ax.imshow(tactile_to_rgb(f))
-            ax.set_xticks([])
-            ax.set_yticks([])
-            if r == 0:
-                ax.set_title(t, fontsize=7)
-    fig.suptitle("TPP: red = concave press, green = convex bulge", fontsize=8)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=80)
-    plt.close(fig)
-    return path
+    """A PNG grid (:func:`exumi_jax.viz.prediction_figure`): per sample, the history, then true
+    and predicted future frames."""
+    return viz.save_figure(viz.prediction_figure(pred, true, history, rows), path, dpi=80)
 
 
 class MetricsLogger:

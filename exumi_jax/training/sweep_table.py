@@ -13,7 +13,11 @@ from typing import Any
 
 import numpy as np
 
+from exumi_jax import viz
+
 __all__ = [
+    "read_results",
+    "bar_figure",
     "write_results",
     "summarize",
     "table_markdown",
@@ -97,28 +101,41 @@ def table_markdown(rows: list[dict[str, Any]]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _bar_chart(rows: list[dict[str, Any]], path: Path) -> Path:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+def bar_figure(rows: list[dict[str, Any]]):
+    """The table as bars (mean +- std over seeds per ablation), every run a dot, persistence
+    dashed (:func:`exumi_jax.viz.ablation_figure`)."""
     summary = summarize(rows)
-    pers = float(np.mean([r["val_mse_persistence"] for r in rows]))
-    fig, ax = plt.subplots(figsize=(1.3 * len(summary) + 2, 3.2))
-    x = np.arange(len(summary))
-    ax.bar(x, [s["mse"] for s in summary], yerr=[s["std"] for s in summary], capsize=4)
-    for i, s in enumerate(summary):  # every seed, so the spread is visible
-        runs = [r["val_mse"] for r in rows if r["ablation"] == s["ablation"]]
-        ax.plot([i] * len(runs), runs, "k.", ms=4)
-    ax.axhline(pers, color="tab:red", ls="--", label="persistence")
-    ax.set_xticks(x, [s["ablation"] for s in summary], rotation=20)
-    ax.set_ylabel("val pixel MSE")
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return path
+    return viz.ablation_figure(
+        [s["ablation"] for s in summary],
+        [s["mse"] for s in summary],
+        [s["std"] for s in summary],
+        [[r["val_mse"] for r in rows if r["ablation"] == s["ablation"]] for s in summary],
+        float(np.mean([r["val_mse_persistence"] for r in rows])),
+    )
+
+
+def _value(text: str) -> Any:
+    if text in ("True", "False"):
+        return text == "True"
+    for kind in (int, float):
+        try:
+            return kind(text)
+        except ValueError:
+            pass
+    return text
+
+
+def read_results(path: str | Path) -> list[dict[str, Any]]:
+    """The rows of a ``results.csv`` (this module's or a sweep folder's), numbers and booleans
+    parsed back, so :func:`table_markdown` and :func:`bar_figure` take them as written."""
+    path = Path(path)
+    if path.is_dir():
+        path = path / "results.csv"
+    with path.open(newline="") as f:
+        rows = [{k: _value(v) for k, v in r.items()} for r in csv.DictReader(f)]
+    if not rows:
+        raise ValueError(f"{path}: no result rows")
+    return rows
 
 
 def write_results(rows: list[dict[str, Any]], out: str | Path) -> dict[str, Path]:
@@ -133,7 +150,11 @@ def write_results(rows: list[dict[str, Any]], out: str | Path) -> dict[str, Path
         writer.writerows(rows)
     md = out / "table.md"
     md.write_text(table_markdown(rows))
-    return {"csv": csv_path, "table": md, "plot": _bar_chart(rows, out / "table.png")}
+    return {
+        "csv": csv_path,
+        "table": md,
+        "plot": viz.save_figure(bar_figure(rows), out / "table.png"),
+    }
 
 
 # ------------------------------------------------------------------------------------ probes

@@ -13,8 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from exumi_jax import geometry
-from exumi_jax.data import tactile
+from exumi_jax import geometry, viz
 from exumi_jax.sim.tasks.base import W_MAX, TaskEnv, encode_action
 
 __all__ = ["Outcome", "RandomController", "rollout", "episode_arrays", "save_gif"]
@@ -99,7 +98,7 @@ def save_gif(frames: list[dict[str, np.ndarray]], path: str | Path, fps: float =
     for f in frames:
         rgb = f["camera0_rgb"]
         h = rgb.shape[0]
-        tac = tactile.display_rgb(f["tactile_combined"])
+        tac = viz.tactile_rgb(f["tactile_combined"])
         tac = cv2.resize(tac, (h, h), interpolation=cv2.INTER_NEAREST)
         images.append(Image.fromarray(np.concatenate([rgb, tac], axis=1)))
     images[0].save(path, save_all=True, append_images=images[1:], duration=int(1000 / fps), loop=0)
