@@ -25,7 +25,7 @@ def test_policy_table_runs_once_and_writes_the_table(tmp_path, monkeypatch):
                                            episode_seconds=2.0), progress=False)  # fmt: skip
     cfg = to_dataclass(
         {
-            "out": str(tmp_path / "table"), "tasks": ["peg_in_hole"], "tactile": ["byol"],
+            "out": str(tmp_path / "table"), "tasks": ["peg_in_hole"], "tactile": ["byol", "tpp"],
             "demos": [4], "episodes": 2, "data": {"path": str(play)}, "model": TINY_MODEL,
             "pretrain_trainer": {"max_steps": 2, "batch_size": 4, "eval_every": 2, **STEPS},
             "env": {"tactile_resolution": 16, "rgb_resolution": 16},
@@ -37,7 +37,7 @@ def test_policy_table_runs_once_and_writes_the_table(tmp_path, monkeypatch):
     )  # fmt: skip
     rows = run_table(cfg)
     got = {(r["policy"], r["demos"]) for r in rows}
-    assert got == {("expert", 0), ("expert_blind", 0), ("random", 0), ("byol", 4)}
+    assert got == {("expert", 0), ("expert_blind", 0), ("random", 0), ("byol", 4), ("tpp", 4)}
     expert = next(r for r in rows if r["policy"] == "expert")
     assert expert["success_rate"] == 1.0 and expert["episodes"] == 2
     for r in rows:

@@ -134,7 +134,10 @@ def restore_ema(
     finally:
         manager.close()
     graphdef, template, rest = nnx.split(model, nnx.Param, ...)
-    return ModelBinder(graphdef, template, rest)(jax.device_get(state["ema"])), meta, step
+    # gathered to this host, then jax arrays on its default device: numpy leaves would break
+    # the model's traced indexing (e.g. the fusion's temporal embedding) under jit/eval_shape
+    ema = jax.tree.map(jnp.asarray, jax.device_get(state["ema"]))
+    return ModelBinder(graphdef, template, rest)(ema), meta, step
 
 
 def load_run(

@@ -179,7 +179,8 @@ def run_table(cfg: PolicyTableConfig) -> list[dict[str, Any]]:
                     t0 = time.perf_counter()
                     try:
                         train_policy(pcfg, progress=cfg.progress)
-                    finally:
+                    finally:  # (run_dir may not exist when training failed at its start)
+                        run_dir.mkdir(parents=True, exist_ok=True)
                         state["wall_s"] = state.get("wall_s", 0.0) + time.perf_counter() - t0
                         state_path.write_text(json.dumps(state))
                 step = checkpoint_step(run_dir)
