@@ -44,6 +44,7 @@ def test_policy_table_runs_once_and_writes_the_table(tmp_path, monkeypatch):
         assert 0.0 <= r["wilson_lo"] <= r["success_rate"] <= r["wilson_hi"] <= 1.0
     table = (tmp_path / "table" / "table.md").read_text()
     assert "vision + touch (BYOL, frozen)" in table and "random floor" in table
+    assert "per hidden condition" not in table  # peg_in_hole's hidden offset is a number
     with open(tmp_path / "table" / "results.csv") as f:
         assert len(list(csv.DictReader(f))) == len(rows)
 
@@ -59,3 +60,22 @@ def test_policy_table_runs_once_and_writes_the_table(tmp_path, monkeypatch):
     monkeypatch.setattr(tab, "evaluate", refuse)
     again = run_table(cfg)
     assert [r["success_rate"] for r in again] == [r["success_rate"] for r in rows]
+
+
+def test_successes_are_split_by_a_categorical_hidden_condition(tmp_path):
+    from exumi_jax.training.policy_table import _row, by_condition, write_table
+
+    def result(pairs):
+        outs = [{"success": s, "final": {"load": load, "opened_m": 0.01}} for load, s in pairs]
+        k = sum(s for _, s in pairs)
+        return {"outcomes": outs, "success_rate": k / len(pairs), "successes": k,
+                "episodes": len(pairs), "seed": 1, "wilson95": [0.0, 1.0]}  # fmt: skip
+
+    r = result([("heavy", True), ("light", True), ("heavy", False), ("light", True)])
+    assert by_condition(r) == "load=heavy 1/2; load=light 2/2"
+    assert by_condition({"outcomes": [{"success": True, "final": {"offset_m": 0.002}}]}) == ""
+    rows = [_row("pull_drawer", 5, "direct", r, 1.0, None),
+            _row("pull_drawer", 0, "expert", result([("heavy", True)]), 0.0, None)]  # fmt: skip
+    md = write_table(rows, tmp_path)
+    assert "| vision + touch (direct) | 5 | load=heavy 1/2; load=light 2/2 |" in md
+    assert "| scripted expert (privileged) | - | load=heavy 1/1 |" in md

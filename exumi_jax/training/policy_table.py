@@ -37,7 +37,7 @@ from exumi_jax.training.config import WANDB_MODES, ModelConfig, TrainerConfig
 from exumi_jax.training.model import checkpoint_step
 from exumi_jax.training.policy_train import TACTILE, PolicyTrainConfig, policy_trainer
 
-__all__ = ["PolicyTableConfig", "run_table", "write_table", "LABELS"]
+__all__ = ["PolicyTableConfig", "run_table", "write_table", "by_condition", "LABELS"]
 
 LABELS = {
     "none": "vision only",
@@ -202,13 +202,31 @@ def _save_eval(ev_dir: Path, result: dict, step: int | None) -> None:
     (ev_dir / "eval.json").write_text(json.dumps(result, indent=1) + "\n")
 
 
+def by_condition(result: dict[str, Any]) -> str:
+    """Successes per value of the episodes' categorical hidden condition (a string field of
+    their ``final`` state, e.g. ``pull_drawer``'s load): ``"load=heavy 18/26; load=light
+    17/24"``, or ``""`` when the task records none (its hidden state is a number)."""
+    outcomes = result.get("outcomes") or []
+    if not outcomes:
+        return ""
+    keys = [k for k, v in outcomes[0].get("final", {}).items() if isinstance(v, str)]
+    if not keys:
+        return ""
+    counts: dict[str, list[int]] = {}
+    for o in outcomes:
+        c = counts.setdefault(str(o["final"][keys[0]]), [0, 0])
+        c[0] += bool(o["success"])
+        c[1] += 1
+    return "; ".join(f"{keys[0]}={v} {s}/{n}" for v, (s, n) in sorted(counts.items()))
+
+
 def _row(task, demos, policy, r, wall_s, run_dir) -> dict[str, Any]:
     lo, hi = r["wilson95"]
     return {
         "task": task, "demos": demos, "policy": policy, "success_rate": r["success_rate"],
         "successes": r["successes"], "episodes": r["episodes"], "wilson_lo": lo,
         "wilson_hi": hi, "seed": r["seed"], "wall_s": round(float(wall_s), 1),
-        "run_dir": str(run_dir or ""),
+        "by_condition": by_condition(r), "run_dir": str(run_dir or ""),
     }  # fmt: skip
 
 
@@ -243,6 +261,19 @@ def write_table(rows: list[dict[str, Any]], out: str | Path, wall_s: float | Non
                 r = next((x for x in learned if x["task"] == t and x["policy"] == tactile), None)
                 cells.append("-" if r is None else _cell(r, r["success_rate"] == best[t] > 0))
             lines.append(f"| {LABELS.get(tactile, tactile)} | " + " | ".join(cells) + " |")
+    split = [t for t in tasks if any(r.get("by_condition") for r in rows if r["task"] == t)]
+    if split:
+        lines += ["", "### successes per hidden condition", "",
+                  "| policy | demos | " + " | ".join(split) + " |", "|---|---|" + "---|" * len(split)]  # fmt: skip
+        for n in [*settings, 0]:
+            for name in dict.fromkeys(r["policy"] for r in rows if r["demos"] == n):
+                cells = []
+                for t in split:
+                    r = next((x for x in rows if x["task"] == t and x["policy"] == name
+                              and x["demos"] == n), None)  # fmt: skip
+                    cells.append("-" if r is None else r.get("by_condition") or "-")
+                label = LABELS.get(name, name)
+                lines.append(f"| {label} | {n or '-'} | " + " | ".join(cells) + " |")
     lines += ["", "### scripted references", "", "| policy | " + " | ".join(tasks) + " |",
               "|---|" + "---|" * len(tasks)]  # fmt: skip
     for name in SCRIPTED:
