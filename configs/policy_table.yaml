@@ -4,8 +4,9 @@
 # data / model / pretrain_trainer: the TPP and BYOL pretraining on play data (the groups of
 # experiments.pretrain; model.resolution must equal env.tactile_resolution). policy / trainer:
 # every policy (exumi_jax/training/policy_train.py); policy_data: their episode split and
-# width_change_weight (exumi_jax/data/policy_samples.py). Evaluation seeds from 1,000,000
-# (never a demonstration's). Finished runs and evals are reused; interrupted runs resume.
+# width_change_weight (exumi_jax/data/policy_samples.py), task_policy_data.<task>: the fields
+# that differ for one task. Evaluation seeds from 1,000,000 (never a demonstration's).
+# Finished runs and evals are reused; interrupted runs resume.
 defaults:
   - policy_table_schema
   - data: synthetic
@@ -16,6 +17,11 @@ defaults:
 
 pretrain_trainer:
   max_steps: 1000
+
+# the drawer's squeeze when the knob slips is a step or two per demonstration: drawn 10x as
+# often (README, "Simulated tactile tasks"); the other tasks draw every step equally
+task_policy_data:
+  pull_drawer: {width_change_weight: 10}
 
 hydra:
   run:

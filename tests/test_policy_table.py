@@ -79,3 +79,24 @@ def test_successes_are_split_by_a_categorical_hidden_condition(tmp_path):
     md = write_table(rows, tmp_path)
     assert "| vision + touch (direct) | 5 | load=heavy 1/2; load=light 2/2 |" in md
     assert "| scripted expert (privileged) | - | load=heavy 1/1 |" in md
+
+
+def test_task_policy_data_overrides_one_task_and_rejects_what_it_does_not_know():
+    import pytest
+
+    from exumi_jax.cli import ConfigError
+
+    base = {"out": "x", "model": {"resolution": 32}}
+    cfg = to_dataclass(
+        {**base, "task_policy_data": {"pull_drawer": {"width_change_weight": 10}}},
+        PolicyTableConfig,
+    )
+    assert cfg.data_for("pull_drawer").width_change_weight == 10
+    assert cfg.data_for("put_ball") == cfg.policy_data  # the others keep policy_data
+    for bad, words in (
+        ({"pull_drawer": {"width_change_wait": 10}}, "width_change_wait"),
+        ({"drawer": {}}, "unknown task 'drawer'"),
+        ({"pull_drawer": {"width_change_weight": 0.5}}, "must be >= 1"),
+    ):
+        with pytest.raises(ConfigError, match=words):
+            to_dataclass({**base, "task_policy_data": bad}, PolicyTableConfig)

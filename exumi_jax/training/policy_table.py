@@ -23,7 +23,7 @@ from __future__ import annotations
 import csv
 import json
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -72,6 +72,9 @@ class PolicyTableConfig:
     policy: PolicyConfig = field(default_factory=PolicyConfig)
     trainer: TrainerConfig = field(default_factory=policy_trainer)
     policy_data: PolicyDataConfig = field(default_factory=PolicyDataConfig)
+    # per task, fields of policy_data that differ for it (e.g. the drawer's squeeze weighting,
+    # which would swamp put_ball, whose re-grasps change the width in half of its steps)
+    task_policy_data: dict[str, dict[str, Any]] = field(default_factory=dict)
     wandb: str = "disabled"
     progress: bool = True
 
@@ -92,8 +95,20 @@ class PolicyTableConfig:
                 f"env.tactile_resolution {self.env.tactile_resolution} must equal the encoders' "
                 f"model.resolution {self.model.resolution}"
             )
+        for task, fields in self.task_policy_data.items():
+            if task not in TASKS:
+                p.append(f"task_policy_data: unknown task {task!r} (tasks: {sorted(TASKS)})")
+                continue
+            try:
+                self.data_for(task)
+            except (TypeError, ValueError) as err:
+                p.append(f"task_policy_data.{task} {dict(fields)}: {err}")
         if p:
             raise ValueError("; ".join(p))
+
+    def data_for(self, task: str) -> PolicyDataConfig:
+        """``policy_data`` with the task's ``task_policy_data`` fields."""
+        return replace(self.policy_data, **dict(self.task_policy_data.get(task, {})))
 
 
 def _pretrain(cfg: PolicyTableConfig, train=None) -> dict[str, str]:
@@ -173,7 +188,7 @@ def run_table(cfg: PolicyTableConfig) -> list[dict[str, Any]]:
                     pcfg = PolicyTrainConfig(
                         task=task, tactile=tactile, encoder_checkpoint=encoders.get(tactile, ""),
                         demos=str(demos), max_demos=n, env=cfg.env, policy=cfg.policy,
-                        trainer=cfg.trainer, data=cfg.policy_data, run_dir=str(run_dir),
+                        trainer=cfg.trainer, data=cfg.data_for(task), run_dir=str(run_dir),
                         wandb=cfg.wandb,
                     )  # fmt: skip
                     t0 = time.perf_counter()
