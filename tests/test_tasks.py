@@ -93,3 +93,21 @@ def test_step_errors_are_clear():
     obs, done, info = env.step(env.current_action())  # holding still changes nothing
     np.testing.assert_allclose(obs["robot0_eef_pos"], env.tcp_pos, atol=1e-6)
     assert not done and info["steps"] == 1
+
+
+def test_put_ball_let_go_just_above_the_table_lands_and_high_up_falls():
+    env = make_task("put_ball", TaskConfig(tactile_resolution=32, rgb_resolution=32))
+    for lift, lands in ((0.005, True), (0.04, False)):
+        env.reset(3, dz=0.0)
+        r = env.ball.half_width
+        pos = env.tcp_pos.copy()
+        pos[2] += r + lift - env.ball_pos[2]  # the ball's bottom `lift` above the table
+        width = env.width
+        for _ in range(3):
+            env.step(encode_action(pos, env.tcp_rot, width)[None])
+        assert abs(env.ball_pos[2] - (r + lift)) < 2e-3 and env.held
+        _, done, info = env.step(encode_action(pos, env.tcp_rot, 0.1)[None])
+        if lands:
+            assert not done and not env.held and abs(env.ball_pos[2] - r) < 1e-9
+        else:
+            assert done and not info["success"] and info["reason"] == "dropped outside the cup"

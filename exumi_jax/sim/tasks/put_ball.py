@@ -10,8 +10,9 @@ Physics (a wedge with low friction): held off-centre, the pads' squeeze has a co
 ``F_n tan(theta)``, ``sin(theta) = dz / r``, pushing the ball out; above ``tan(theta) > MU``
 the ball creeps out of the grip once it is lifted (the pads slip), faster the further out it
 is, and falls when its centre leaves the pads. On the table, the table holds it. Opening the
-gripper releases it: above the cup's opening it drops in (success); anywhere else once lifted,
-it falls (failure); on the table it just stays there (and may be grasped again).
+gripper releases it: above the cup's opening it drops in (success); anywhere else more than
+``LAND_H`` (2 cm) above the table it falls (failure); on the table or just above it, it lands
+and stays there (and may be grasped again).
 
 The expert knows ``dz``: if the grasp is off-centre it sets the ball down, lets go, moves the
 pads to the ball's equator and grasps again, then carries the ball over the cup and opens. ``blind=True`` carries
@@ -37,6 +38,7 @@ CUP_R, CUP_H = 0.045, 0.06  # m, inner radius and height of the cup
 LIFT = 0.03  # m, how far above the cup's rim the expert carries the ball's bottom
 SPEED = 0.08  # m/s, the expert's transport speed
 SQUEEZE_MM = (0.6, 0.9)  # gel penetration of the grasp
+LAND_H = 0.02  # m: let go with its bottom this close to the table, the ball lands and stays
 
 
 class PutBall(TaskEnv):
@@ -105,8 +107,10 @@ class PutBall(TaskEnv):
         grips = on_pads and d_l > 0 and d_r > 0
         if self.held and not grips:
             self.held = False
-            if self.ball_pos[2] > r_ball + 1e-3:  # it falls
+            if self.ball_pos[2] > r_ball + LAND_H:  # it falls
                 self._drop()
+            else:  # a soft ball let go just above the table lands there (and may be re-grasped)
+                self.ball_pos[2] = r_ball
         elif not self.held and not self.released and grips:
             self.held = True  # grasped again on the table
             self.r_rel = r.copy()
