@@ -6,7 +6,8 @@
 
 The chunks are the run's fixed validation set (the one its ``val/*`` metrics use, in the same
 order), the prediction is the EMA model's point prediction as in the run's evals, and the
-shuffled-actions prediction gives each chunk the next chunk's actions (the eval's shuffle):
+shuffled-actions prediction gives each chunk the previous chunk's actions in its batch (the
+eval's shuffle, ``evaluation.shuffle_actions``):
 the gap between the two is what the action input contributes.
 """
 
@@ -23,7 +24,7 @@ from flax import nnx
 from exumi_jax.data.pipeline import ChunkSource
 from exumi_jax.sim.default_dataset import resolve_dataset
 from exumi_jax.training.config import model_pipeline
-from exumi_jax.training.evaluation import persistence
+from exumi_jax.training.evaluation import persistence, shuffle_actions
 from exumi_jax.training.model import checkpoint_step, load_run
 
 __all__ = ["Predictions", "tpp_predictions"]
@@ -38,7 +39,7 @@ class Predictions:
       true: ``(B, 4, H, W, 3)`` the true future frames.
       pred: ``(B, 4, H, W, 3)`` the point prediction.
       pred_shuffled: ``(B, 4, H, W, 3)`` the prediction with each chunk's actions replaced by
-        the next chunk's.
+        the previous chunk's in its batch.
       per_step: ``{"model", "shuffled actions", "persistence"} -> (4,)`` pixel MSE per future
         step over the ``B`` chunks (persistence: the current frame repeated).
       step: the checkpoint's step.
@@ -91,7 +92,7 @@ def tpp_predictions(
             if b >= batches:
                 break
             batch = {k: jnp.asarray(host[k]) for k in keys}
-            shuffled = dict(batch, actions=jnp.roll(batch["actions"], 1, axis=0))
+            shuffled = shuffle_actions(batch)
             key = jax.random.fold_in(jax.random.key(cfg.trainer.seed), b)
             keep = np.asarray(host.get("valid", np.ones(batch_size, bool)), bool)
             out["history"].append(np.asarray(host["tactile_history"])[keep])

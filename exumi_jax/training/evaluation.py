@@ -37,7 +37,13 @@ import numpy as np
 
 from exumi_jax.training.distributed import local_rows, sum_over_processes
 
-__all__ = ["persistence", "ErrorAccumulator", "evaluate_predictions", "beats_persistence_line"]
+__all__ = [
+    "persistence",
+    "shuffle_actions",
+    "ErrorAccumulator",
+    "evaluate_predictions",
+    "beats_persistence_line",
+]
 
 
 def persistence(history: np.ndarray, steps: int = 4) -> np.ndarray:
@@ -106,6 +112,12 @@ class ErrorAccumulator:
         return out
 
 
+def shuffle_actions(batch: dict) -> dict:
+    """``batch`` with each chunk's actions replaced by the previous chunk's in the batch (the
+    first gets the last's): the evals' test of whether the model uses its action input."""
+    return dict(batch, actions=jnp.roll(batch["actions"], 1, axis=0))
+
+
 def evaluate_predictions(
     predict: Callable[[Any, dict, jax.Array], jax.Array],
     params: Any,
@@ -124,7 +136,7 @@ def evaluate_predictions(
         if max_batches is not None and b >= max_batches:
             break
         k = jax.random.fold_in(key, b)
-        shuffled = dict(batch, actions=jnp.roll(batch["actions"], 1, axis=0))
+        shuffled = shuffle_actions(batch)
         preds = {
             "mse": predict(params, batch, k),
             "mse_shuffled_actions": predict(params, shuffled, k),
