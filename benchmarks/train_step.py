@@ -62,7 +62,8 @@ def model_flops(model_cfg: dict, batch: dict, dtype: str) -> float:
 def breakdown(model_cfg: dict, dtype: str, batch: int = 1) -> dict:
     """Seconds of forward + backward of each part of a batch-``batch`` step, timed alone: the VAE
     encoder on the 4 history frames, the VAE encoder on the 4 future frames (forward only), the
-    VAE decoder on the frames of the two pixel losses, the fusion encoder and decoder, the
+    VAE decoder on the frames of the two pixel losses (and the current frame's latent, which the
+    pixel-residual prediction decodes too), the fusion encoder and decoder, the
     diffusion head."""
     import jax
     import jax.numpy as jnp
@@ -73,7 +74,9 @@ def breakdown(model_cfg: dict, dtype: str, batch: int = 1) -> dict:
     r, lat = m.resolution, m.resolution // m.vae.downsample
     rng = jax.random.key(0)
     frames = jax.random.uniform(rng, (batch, 4, r, r, 3))
-    n_dec = (m.recon_frames or 4) + (m.vae_recon_frames or 4)
+    n_dec = (
+        (m.recon_frames or 4) + (m.vae_recon_frames or 4) + int(m.pixel_residual and model.residual)
+    )
     z = jax.random.normal(rng, (batch, n_dec, lat, lat, m.vae.latent_channels))
     tok = model.tokens_per_frame
     d, td = m.fusion.width, model.token_dim

@@ -6,7 +6,9 @@ Runs the same measurements twice in fresh processes: once with ``EXUMI_XLA_DEFAU
 own defaults) and once with :data:`exumi_jax.xla_flags.CPU_DEFAULTS`, and prints both side by
 side: 3 x 3 convolution forward / input gradient / weight gradient at the VAE's 224 x 224 x 128
 level, one VAE ResBlock forward + backward, the temporaries of a checkpointed ResBlock chain,
-and the attention core at the decoder's 1,591 tokens (flax's einsum layout vs heads first).
+the decoder's last upsampling conv (resize + 3 x 3 conv vs the phase-split 2 x 2 conv of
+``models.vae.upsample_conv``) and the attention core at the decoder's 1,591 tokens (flax's
+einsum layout vs heads first).
 """
 
 from __future__ import annotations
@@ -40,7 +42,7 @@ def child() -> dict:
 
     import exumi_jax  # noqa: F401  (applies the flags unless EXUMI_XLA_DEFAULTS=0)
     from exumi_jax.models.layers import heads_first_attention
-    from exumi_jax.models.vae import ResBlock
+    from exumi_jax.models.vae import ResBlock, upsample_conv
 
     out: dict = {}
     x = jax.random.normal(jax.random.key(0), (1, 224, 224, 128))
@@ -73,6 +75,19 @@ def child() -> dict:
         g = jax.jit(jax.grad(lambda p, x, r=remat: chain(p, x, r)))
         mem = g.lower(params4, small).compile().memory_analysis().temp_size_in_bytes
         out[f"chain_temp_mb_remat_{remat}"] = mem / 1e6
+
+    # the decoder's last upsampling (112 -> 224, 128 channels): resize then 3 x 3 conv, or the
+    # same function as one 2 x 2 conv per output phase at 112 x 112 (models.vae.upsample_conv)
+    up_graph, up_params = nnx.split(nnx.Conv(128, 128, (3, 3), rngs=nnx.Rngs(0)))
+    low = jax.random.normal(jax.random.key(3), (1, 112, 112, 128))
+    for name, fn in (
+        ("resize_conv", lambda c, h: c(jax.image.resize(h, (1, 224, 224, 128), "nearest"))),
+        ("phase_conv", upsample_conv),
+    ):
+        g = jax.jit(
+            jax.grad(lambda p, h, f=fn: jnp.mean(f(nnx.merge(up_graph, p), h) ** 2), argnums=(0, 1))
+        )
+        out[f"upsample_224_{name}_fwd_bwd_ms"] = 1e3 * _time(g, up_params, low)
 
     q, k, v = (jax.random.normal(jax.random.key(i), (1, 1591, 12, 64)) for i in range(3))
     for name, fn in (("flax", nnx.dot_product_attention), ("heads_first", heads_first_attention)):

@@ -19,6 +19,7 @@ def _unstacked(stack: BlockStack, i: int) -> nnx.Module:
 
 
 def test_block_stack_is_the_blocks_in_order_and_remat_changes_nothing():
+    """Also with ``save_dots``, which recomputes fewer matmuls in the backward pass."""
     x = jax.random.normal(jax.random.key(0), (2, 7, 12))
     stack = BlockStack(lambda r: TransformerBlock(12, 3, rngs=r), 3, rngs=nnx.Rngs(0))
     want = x
@@ -30,12 +31,26 @@ def test_block_stack_is_the_blocks_in_order_and_remat_changes_nothing():
     def loss(m, x):
         return jnp.sum(jnp.sin(m(x)))
 
-    g_plain = nnx.grad(loss)(stack, x)
+    def dots_in_grad() -> int:  # matmuls the gradient's program runs (recomputed ones too)
+        graphdef, state = nnx.split(stack)
+        grad = jax.grad(lambda s, x: loss(nnx.merge(graphdef, s), x))
+        return str(jax.make_jaxpr(grad)(state, x)).count("dot_general")
+
+    g_plain, dots_plain = nnx.grad(loss)(stack, x), dots_in_grad()
     stack.remat = True
-    g_remat = nnx.grad(loss)(stack, x)
+    g_remat, dots_remat = nnx.grad(loss)(stack, x), dots_in_grad()
+    stack.save_dots = True
+    g_saved, dots_saved = nnx.grad(loss)(stack, x), dots_in_grad()
     np.testing.assert_allclose(stack(x), want, rtol=1e-5, atol=1e-5)
-    for a, b in zip(jax.tree.leaves(g_plain), jax.tree.leaves(g_remat), strict=True):
-        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6)
+    for g in (g_remat, g_saved):
+        for a, b in zip(jax.tree.leaves(g_plain), jax.tree.leaves(g), strict=True):
+            np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6)
+    # remat recomputes the dense matmuls whose outputs the backward pass needs (q, k, v, out,
+    # the first MLP layer: all but the last, which feeds only the residual sum) and attention's
+    # 2; saving the dense outputs leaves only attention's to recompute
+    assert dots_remat == dots_plain + 7 and dots_saved == dots_plain + 2, (
+        dots_plain, dots_remat, dots_saved,
+    )  # fmt: skip
 
 
 def test_block_stack_with_a_condition_and_zero_depth():

@@ -10,7 +10,7 @@ from flax import nnx
 from exumi_jax.models.diffusion import CosineSchedule, DiffusionConfig, ddim_sample
 from exumi_jax.models.fusion import FusionConfig
 from exumi_jax.models.tpp import TPP, TPPConfig
-from exumi_jax.models.vae import VAE, VAEConfig, kl_divergence
+from exumi_jax.models.vae import VAE, VAEConfig, kl_divergence, upsample_conv
 from exumi_jax.training.state import OptimConfig, init_state, make_optimizer
 from exumi_jax.training.step import ModelBinder
 
@@ -58,6 +58,34 @@ def test_vae_shapes_odd_sizes_and_kl():
     assert float(kl_divergence(mean, logvar)) >= 0.0
     z = VAE.sample(mean, logvar, jax.random.key(0))
     assert z.shape == mean.shape and not np.allclose(z, mean)
+
+
+@pytest.mark.parametrize("shape", [(5, 7, 3, 11), (1, 1, 2, 3)])
+def test_upsample_conv_is_the_conv_of_the_nearest_upsampled_map(shape):
+    """The decoder's phase-split upsampling conv equals conv(nearest 2x upsample) in value and in
+    both gradients, with the same parameters (odd sizes and a 1 x 1 map catch border errors)."""
+    h, w, c_in, c_out = shape
+    conv = nnx.Conv(c_in, c_out, (3, 3), rngs=nnx.Rngs(0))
+    conv.bias[...] = jax.random.normal(jax.random.key(2), (c_out,))
+    x = jax.random.normal(jax.random.key(1), (2, h, w, c_in))
+    graphdef, params = nnx.split(conv)
+
+    def reference(p, x):
+        up = jax.image.resize(x, (2, 2 * h, 2 * w, c_in), "nearest")
+        return nnx.merge(graphdef, p)(up)
+
+    def ours(p, x):
+        return upsample_conv(nnx.merge(graphdef, p), x)
+
+    np.testing.assert_allclose(ours(params, x), reference(params, x), atol=2e-6)
+    assert ours(params, x).shape == (2, 2 * h, 2 * w, c_out)
+    # a loss that weighs every output pixel differently
+    grads = [
+        jax.grad(lambda p, x, f=f: jnp.sum(jnp.sin(f(p, x))), argnums=(0, 1))(params, x)
+        for f in (ours, reference)
+    ]
+    for a, b in zip(*map(jax.tree.leaves, grads), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
 
 
 def test_tokens_round_trip(model):

@@ -46,6 +46,9 @@ class FusionConfig:
     max_mask_ratio: float = 0.5
     max_offset: int = 64
     remat: bool = False
+    # with remat: keep the projections' and MLPs' outputs, recompute norms and attention only
+    # (layers.BlockStack): fewer FLOPs for more memory
+    remat_save_dots: bool = False
     # each future query starts from the encoder's output at the same patch of the current frame
     # plus the mean of the action outputs and, per future frame, a projection of all of them in
     # order (each narrowed to action_skip_dim values): without it the queries reach the actions
@@ -90,8 +93,9 @@ class FusionTransformer(nnx.Module):
         def block(r: nnx.Rngs) -> TransformerBlock:
             return TransformerBlock(d, cfg.heads, rngs=r, dtype=dtype)
 
-        self.encoder = BlockStack(block, cfg.depth, rngs=rngs, remat=cfg.remat)
-        self.decoder = BlockStack(block, cfg.decoder_depth, rngs=rngs, remat=cfg.remat)
+        stack = {"rngs": rngs, "remat": cfg.remat, "save_dots": cfg.remat_save_dots}
+        self.encoder = BlockStack(block, cfg.depth, **stack)
+        self.decoder = BlockStack(block, cfg.decoder_depth, **stack)
         self.enc_norm = nnx.LayerNorm(d, rngs=rngs, dtype=dtype)
         self.out_norm = nnx.LayerNorm(d, rngs=rngs, dtype=dtype)
         if cfg.query_skip:

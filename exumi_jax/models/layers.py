@@ -29,12 +29,15 @@ class BlockStack(nnx.Module):
 
     With ``remat`` each block's activations are recomputed in the backward pass, keeping only
     the ``(B, L, D)`` carry per block, inside a rolled scan (paper size: 10.3 -> 3.4 GB of
-    temporaries). Without ``remat`` the scan is unrolled (~10 % faster on CPU).
+    temporaries). Without ``remat`` the scan is unrolled (~10 % faster on CPU). ``save_dots``
+    (with ``remat``) keeps the outputs of the matmuls that have no batch dimension (the
+    projections and MLPs, not attention's per-head products) and recomputes only the rest:
+    most of the recomputed FLOPs, for ``(B, L, 7.5 D)`` floats per block of a transformer.
     """
 
     def __init__(self, make: Callable[[nnx.Rngs], nnx.Module], depth: int, *, rngs: nnx.Rngs,
-                 remat: bool = False):  # fmt: skip
-        self.depth, self.remat = depth, remat
+                 remat: bool = False, save_dots: bool = False):  # fmt: skip
+        self.depth, self.remat, self.save_dots = depth, remat, save_dots
         layers = None
         if depth:
             blocks = [make(rngs) for _ in range(depth)]
@@ -52,7 +55,10 @@ class BlockStack(nnx.Module):
             return nnx.merge(graphdef, layer_state)(carry, *args), None
 
         if self.remat:
-            x, _ = jax.lax.scan(jax.checkpoint(body), x, state)
+            policy = (
+                jax.checkpoint_policies.dots_with_no_batch_dims_saveable if self.save_dots else None
+            )
+            x, _ = jax.lax.scan(jax.checkpoint(body, policy=policy), x, state)
         else:  # unrolled: ~10 % faster on CPU than a rolled loop, same parameters
             x, _ = jax.lax.scan(body, x, state, unroll=self.depth)
         return x

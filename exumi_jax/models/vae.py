@@ -12,12 +12,13 @@ from dataclasses import dataclass, field
 
 import jax
 import jax.numpy as jnp
+from einops import rearrange
 from flax import nnx
 
 from exumi_jax.models import prng
 from exumi_jax.models.prng import conv_kernel_init
 
-__all__ = ["VAEConfig", "VAE", "kl_divergence"]
+__all__ = ["VAEConfig", "VAE", "kl_divergence", "upsample_conv"]
 
 
 @dataclass
@@ -129,6 +130,40 @@ class Encoder(nnx.Module):
         return self.out(jax.nn.silu(self.norm(h)))
 
 
+# Which 3 x 3 taps land on each of the two input rows (or columns) an output phase sees after a
+# 2x nearest upsampling: even output rows see input rows (i - 1, i) through taps (0, 1 + 2), odd
+# rows see (i, i + 1) through taps (0 + 1, 2). (phase, window tap, kernel tap)
+_PHASE_TAPS = ((1, 0, 0), (0, 1, 1)), ((1, 1, 0), (0, 0, 1))
+
+
+def upsample_conv(conv: nnx.Conv, h: jax.Array) -> jax.Array:
+    """``conv(nearest_upsample_2x(h))`` for a stride-1 ``SAME`` 3 x 3 ``conv``, computed at the
+    input's resolution: ``(B, H, W, C_in)`` -> ``(B, 2H, 2W, C_out)``.
+
+    Each output pixel of a 3 x 3 conv over a nearest-upsampled map sees only a 2 x 2 window of
+    the input (its four phases, even / odd row x column, see different windows), whose taps are
+    sums of the 3 x 3 kernel's taps. So one 2 x 2 conv with 4 C_out outputs on the input padded
+    by one pixel, then interleaving the phases, is the same function of the same parameters
+    (up to float rounding) at 16 instead of 36 multiply-adds per output pixel and channel pair,
+    and without the upsampled input in memory (paper decoder: 37 -> 17 GFLOP per frame).
+    """
+    b, hh, ww, _ = h.shape
+    kernel, bias = conv.kernel[...], conv.bias[...] if conv.bias is not None else None
+    h, kernel, bias = conv.promote_dtype((h, kernel, bias), dtype=conv.dtype)
+    taps = jnp.asarray(_PHASE_TAPS, kernel.dtype)
+    k2 = jnp.einsum("aiy,cjx,yxdo->ijdaco", taps, taps, kernel)
+    k2 = rearrange(k2, "i j d a c o -> i j d (a c o)")
+    y = jax.lax.conv_general_dilated(
+        jnp.pad(h, ((0, 0), (1, 1), (1, 1), (0, 0))), k2, (1, 1), "VALID",
+        dimension_numbers=("NHWC", "HWIO", "NHWC"),
+    )  # fmt: skip
+    y = rearrange(y, "b h w (a c o) -> b a c h w o", a=2, c=2)
+    # phase (a, c) of output pixel (2i + a, 2j + c) is window (i + a, j + c) of the padded input
+    rows = [jnp.stack([y[:, a, c, a : a + hh, c : c + ww] for c in (0, 1)], 1) for a in (0, 1)]
+    out = rearrange(jnp.stack(rows, 1), "b a c h w o -> b (h a) (w c) o")
+    return out if bias is None else out + bias
+
+
 class Decoder(nnx.Module):
     def __init__(self, cfg: VAEConfig, *, rngs: nnx.Rngs, dtype=None):
         chans = [cfg.base_channels * m for m in cfg.channel_mult][::-1]
@@ -146,9 +181,8 @@ class Decoder(nnx.Module):
         for level, up in zip(self.blocks, self.ups, strict=True):
             for blk in level:
                 h = blk(h)
-            if up is not None:
-                b, hh, ww, cc = h.shape
-                h = up(jax.image.resize(h, (b, 2 * hh, 2 * ww, cc), "nearest"))
+            if up is not None:  # = up(2x nearest upsampling of h), 2.25x fewer FLOPs
+                h = upsample_conv(up, h)
         return self.out(jax.nn.silu(self.norm(h)))
 
 
