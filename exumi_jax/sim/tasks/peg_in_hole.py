@@ -1,10 +1,15 @@
 """``peg_in_hole``: insert a held peg whose offset in the grasp only the pads can see.
 
 Scene: a plate (a block with its top at ``PLATE_TOP``) with a round hole, and a peg held upright
-between the pads. The peg sits off-centre on the pads by a hidden offset along the pad (TCP y,
-the pads' v axis) of up to +-8 mm; the wrist camera does not draw the held peg (on the gripper
-the fingers hide it), so the camera sees the same image for every offset, while the peg's
-imprint on the pads moves with it.
+between the pads, 2-4 cm above the hole: the TCP starts over the hole's axis (within
+``START_JITTER``), as after a coarse approach. The peg sits off-centre on the pads by a hidden
+offset along the pad (TCP y, the pads' v axis) of up to +-8 mm; the wrist camera does not draw
+the held peg (on the gripper the fingers hide it), so the camera sees the same image for every
+offset, while the peg's imprint on the pads moves with it. The start is lined up because the
+wrist camera cannot do that part at the policies' resolution: at 64 px it sees the plate at
+~0.13 px/mm, so the 3 mm chamfer is under half a pixel (with starts up to 3 cm off, the first
+policy table's vision-only and direct-touch policies met the plate a median 24 / 17 mm off the
+axis and never inserted, while the task's point, the grasp offset, went untested).
 
 Physics: the peg moves rigidly with the grip. Its tip enters the hole only when it is within the
 chamfer (3 mm) of the hole's axis; otherwise the plate stops it and it is pushed up in the grip (the
@@ -38,6 +43,7 @@ INSERTED = 0.015  # m, success depth of the tip below the plate's top
 MAX_OFFSET = 0.008  # m, hidden offset of the peg along the pads
 GRIP_MM = 0.8
 SPEED = 0.05  # m/s, the expert's moves
+START_JITTER = 0.001  # m, the start's lateral distance from the hole's axis, at most
 
 
 class PegInHole(TaskEnv):
@@ -78,7 +84,8 @@ class PegInHole(TaskEnv):
         self.fell = False
         self.pushed = False
         self.tcp_rot = tcp_rotation(float(rng.uniform(-0.3, 0.3)), 0.0)
-        start = self.hole + np.array([rng.uniform(-0.03, 0.03), rng.uniform(-0.03, 0.03), 0.0])
+        jitter = rng.uniform(-START_JITTER, START_JITTER, 2) / np.sqrt(2)
+        start = self.hole + np.array([*jitter, 0.0])
         self.width = 2 * (PEG_R - GRIP_MM * 1e-3)
         tip_above = float(rng.uniform(0.02, 0.04))
         self.tcp_pos = start + np.array([0, 0, tip_above + PEG_LEN / 2 + self.depth_in_grip])
