@@ -22,10 +22,22 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _model_cfg(name: str) -> dict:
+def _model_cfg(name: str, sets: list[str] = ()) -> dict:
+    """``configs/model/NAME.yaml`` with ``--set`` overrides (``fusion.remat_save_dots=true``:
+    dotted key, YAML value)."""
     import yaml
 
-    return yaml.safe_load((ROOT / "configs" / "model" / f"{name}.yaml").read_text())
+    cfg = yaml.safe_load((ROOT / "configs" / "model" / f"{name}.yaml").read_text())
+    for item in sets:
+        key, sep, value = item.partition("=")
+        if not sep:
+            sys.exit(f"--set {item!r}: expected KEY=VALUE")
+        *parents, leaf = key.split(".")
+        node = cfg
+        for p in parents:
+            node = node.setdefault(p, {})
+        node[leaf] = yaml.safe_load(value)
+    return cfg
 
 
 def _build(model_cfg: dict, dtype: str):
@@ -116,7 +128,9 @@ def breakdown(model_cfg: dict, dtype: str, batch: int = 1) -> dict:
     }
 
 
-def child(model_name: str, batch: int, steps: int, dtype: str, mu_dtype: str) -> dict:
+def child(
+    model_name: str, batch: int, steps: int, dtype: str, mu_dtype: str, sets: list[str] = ()
+) -> dict:
     import jax
     import jax.numpy as jnp
     import numpy as np
@@ -127,7 +141,7 @@ def child(model_name: str, batch: int, steps: int, dtype: str, mu_dtype: str) ->
     from exumi_jax.training.state import OptimConfig, init_state, make_optimizer
     from exumi_jax.training.step import ModelBinder, make_train_step
 
-    model_cfg = _model_cfg(model_name)
+    model_cfg = _model_cfg(model_name, sets)
     cfg, model = _build(model_cfg, dtype)
     r, rr, a = cfg.model.resolution, cfg.model.rgb_resolution, cfg.pipeline.num_actions
     rng = np.random.default_rng(0)
@@ -180,6 +194,7 @@ def child(model_name: str, batch: int, steps: int, dtype: str, mu_dtype: str) ->
     med = statistics.median(times[1:] if len(times) > 1 else times)
     return {
         "model": model_name,
+        "sets": list(sets),
         "batch": batch,
         "dtype": dtype,
         "mu_dtype": mu_dtype,
@@ -246,16 +261,19 @@ def main() -> None:
     ap.add_argument("--mu-dtype", default="float32", choices=["float32", "bfloat16"])
     ap.add_argument("--loader", action="store_true")
     ap.add_argument("--breakdown", action="store_true", help="time each part of the step alone")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="override the model config, e.g. fusion.remat_save_dots=true")  # fmt: skip
     ap.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args()
     args.steps = args.steps or (3 if args.model == "paper" else 12)
     if args.child:
         if args.breakdown:
             print(
-                "RESULT " + json.dumps(breakdown(_model_cfg(args.model), args.dtype, args.batch[0]))
+                "RESULT "
+                + json.dumps(breakdown(_model_cfg(args.model, args.set), args.dtype, args.batch[0]))
             )
             return
-        res = child(args.model, args.batch[0], args.steps, args.dtype, args.mu_dtype)
+        res = child(args.model, args.batch[0], args.steps, args.dtype, args.mu_dtype, args.set)
         print("RESULT " + json.dumps(res))
         return
     results = []
@@ -263,7 +281,8 @@ def main() -> None:
         r = _run_child(
             f"batch {b}",
             ["--model", args.model, "--batch", str(b), "--steps", str(args.steps)]
-            + ["--dtype", args.dtype, "--mu-dtype", args.mu_dtype],
+            + ["--dtype", args.dtype, "--mu-dtype", args.mu_dtype]
+            + [f"--set={x}" for x in args.set],
         )
         if r is None:
             continue
@@ -275,6 +294,7 @@ def main() -> None:
             f"{r['step_gflop']:.1f} model GFLOP/step (no remat), "
             f"{r['achieved_gflops']:.1f} GFLOP/s = {r['achieved_gflops'] / r['matmul_ceiling_gflops']:.0%} "
             f"of the {r['matmul_ceiling_gflops']:.1f} GFLOP/s matmul ceiling (compile {r['compile_s']:.0f} s)"
+            + (f"; model overrides: {' '.join(r['sets'])}" if r["sets"] else "")
         )
         st = r["rss_stages_gb"]
         print(
@@ -297,6 +317,7 @@ def main() -> None:
         parts = _run_child(
             "breakdown",
             ["--breakdown", "--model", args.model, "--dtype", args.dtype]
+            + [f"--set={x}" for x in args.set]
             + ["--batch", str(args.batch[0])],
         )
         if parts is not None:
