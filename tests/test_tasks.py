@@ -111,3 +111,34 @@ def test_put_ball_let_go_just_above_the_table_lands_and_high_up_falls():
             assert not done and not env.held and abs(env.ball_pos[2] - r) < 1e-9
         else:
             assert done and not info["success"] and info["reason"] == "dropped outside the cup"
+
+
+def test_peg_aim_error_is_the_tips_distance_from_the_axis_at_the_plate():
+    """The expert aims the peg (error ~0); the blind script aims the TCP, so its peg meets the
+    plate its grasp offset off the axis (up to the start's 1 mm jitter)."""
+    from exumi_jax.sim.tasks.peg_in_hole import START_JITTER
+
+    env = make_task("peg_in_hole", TaskConfig(tactile_resolution=32, rgb_resolution=32))
+    for seed in range(4):
+        out, _ = rollout(env, make_expert(env), seed)
+        assert out.final["aim_error_m"] < 5e-4, out
+        env.reset(seed)
+        assert env.info()["aim_error_m"] is None  # not down at the plate yet
+        offset = env.offset
+        out, _ = rollout(env, make_expert(env, blind=True), seed)
+        assert abs(out.final["aim_error_m"] - abs(offset)) <= START_JITTER + 5e-4, (out, offset)
+
+
+def test_put_ball_records_how_close_the_ball_came_and_where_it_was_let_go():
+    env = make_task("put_ball", TaskConfig(tactile_resolution=32, rgb_resolution=32))
+    env.reset(5)
+    start = np.linalg.norm(env.ball_pos[:2] - env.cup_pos[:2])
+    info = env.info()
+    assert info["closest_to_cup_m"] == pytest.approx(start) and info["let_go_height_m"] is None
+    out, _ = rollout(env, make_expert(env), 5)
+    assert out.success and out.final["closest_to_cup_m"] < 0.01
+    assert out.final["let_go_height_m"] is not None
+    env.reset(5, dz=0.0)  # opening at once, where it was lifted: let go ~2 cm up, not at the cup
+    _, _, info = env.step(encode_action(env.tcp_pos, env.tcp_rot, 0.1)[None])
+    assert info["closest_to_cup_m"] == pytest.approx(start, abs=1e-6)
+    assert info["let_go_height_m"] == pytest.approx(env.tcp_pos[2] - env.ball.half_width, abs=2e-3)

@@ -83,6 +83,7 @@ class PegInHole(TaskEnv):
         self.held = True
         self.fell = False
         self.pushed = False
+        self.aim_error: float | None = None  # m, see privileged()
         self.tcp_rot = tcp_rotation(float(rng.uniform(-0.3, 0.3)), 0.0)
         jitter = rng.uniform(-START_JITTER, START_JITTER, 2) / np.sqrt(2)
         start = self.hole + np.array([*jitter, 0.0])
@@ -104,6 +105,8 @@ class PegInHole(TaskEnv):
             want = self._held_peg_pos(pos, rot)
             lateral = want[:2] - self.hole[:2]
             tip_z = want[2] - PEG_LEN / 2
+            if self.aim_error is None and tip_z < PLATE_TOP:
+                self.aim_error = float(np.linalg.norm(lateral))
             if self.inserted or (tip_z < PLATE_TOP and np.linalg.norm(lateral) <= CHAMFER):
                 if tip_z < PLATE_TOP:
                     self.inserted = True
@@ -158,7 +161,10 @@ class PegInHole(TaskEnv):
         return self.peg, self.peg_pos, np.eye(3), extras, not self.held
 
     def privileged(self) -> dict[str, Any]:
-        return {"offset_m": self.offset, "inserted_m": self.inserted_depth(), "pushed": self.pushed}
+        """Also ``aim_error_m``: the tip's lateral distance from the hole's axis when it first
+        came down to the plate's top (None before): inside ``CHAMFER`` it enters."""
+        return {"offset_m": self.offset, "inserted_m": self.inserted_depth(), "pushed": self.pushed,
+                "aim_error_m": self.aim_error}  # fmt: skip
 
 
 class PegInHoleExpert:

@@ -78,6 +78,8 @@ class PutBall(TaskEnv):
         self.r_rel = np.array([0.0, 0.0, self.dz])
         self.ball_pos = self.tcp_pos + self.tcp_rot @ self.r_rel
         self.held, self.released, self.in_cup = True, False, False
+        self.closest_to_cup = float(np.linalg.norm(self.ball_pos[:2] - self.cup_pos[:2]))
+        self.let_go_height: float | None = None  # m, see privileged()
 
     @property
     def dz_safe(self) -> float:
@@ -107,6 +109,8 @@ class PutBall(TaskEnv):
         grips = on_pads and d_l > 0 and d_r > 0
         if self.held and not grips:
             self.held = False
+            if self.let_go_height is None:
+                self.let_go_height = float(self.ball_pos[2] - r_ball)
             if self.ball_pos[2] > r_ball + LAND_H:  # it falls
                 self._drop()
             else:  # a soft ball let go just above the table lands there (and may be re-grasped)
@@ -116,6 +120,8 @@ class PutBall(TaskEnv):
             self.r_rel = r.copy()
         if not on_pads:
             d_l = d_r = -1.0
+        off_cup = float(np.linalg.norm(self.ball_pos[:2] - self.cup_pos[:2]))
+        self.closest_to_cup = min(self.closest_to_cup, off_cup)
         self.contacts = (
             pad_contact(self.ball, d_l, r, +1, 0.5 * load),
             pad_contact(self.ball, d_r, r, -1, 0.5 * load),
@@ -139,7 +145,12 @@ class PutBall(TaskEnv):
                                                        np.eye(3)),), True  # fmt: skip
 
     def privileged(self) -> dict[str, Any]:
-        return {"dz_m": float(self.r_rel[2]) if self.held else self.dz, "in_cup": self.in_cup}
+        """Also ``closest_to_cup_m`` (the ball's least horizontal distance from the cup's axis
+        so far; it goes in below ``CUP_R - 0.6 r``) and ``let_go_height_m`` (its bottom's height
+        above the table when the pads first let it go, None while they have not; above
+        ``LAND_H`` outside the cup it falls)."""
+        return {"dz_m": float(self.r_rel[2]) if self.held else self.dz, "in_cup": self.in_cup,
+                "closest_to_cup_m": self.closest_to_cup, "let_go_height_m": self.let_go_height}  # fmt: skip
 
 
 class PutBallExpert:
