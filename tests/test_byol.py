@@ -163,3 +163,28 @@ def test_method_byol_trains_through_the_pretraining_loop(tiny_dataset, tmp_path)
         _run_cfg(tiny_dataset, tmp_path / "c", ablation={"name": "no_action", "use_action": False})
     with pytest.raises(ConfigError, match="method must be one of"):
         _run_cfg(tiny_dataset, tmp_path / "c", method="simclr")
+
+
+def test_keypoint_readout_finds_where_a_contact_is():
+    """``spatial_keypoints`` returns the grid position of a peaked map; a FrameEncoder with
+    keypoints tells a blob from its mirror image, which mean pooling barely does."""
+    from exumi_jax.models.byol import FrameEncoder
+    from exumi_jax.models.layers import feature_grid, spatial_keypoints
+
+    grid = feature_grid(3, 5)  # x across 5 columns, y down 3 rows, row-major
+    assert grid.shape == (15, 2)
+    logits = jnp.full((1, 15, 2), -1e9).at[0, 7, 0].set(0.0).at[0, 14, 1].set(0.0)
+    np.testing.assert_allclose(
+        spatial_keypoints(logits, grid)[0], [0.0, 0.0, 0.8, 2 / 3], atol=1e-6
+    )
+
+    img = np.zeros((2, 31, 31, 3), np.float32)
+    img[0, 13:18, 5:10] = 1.0
+    img[1, 13:18, 21:26] = 1.0  # the same blob, mirrored left-right
+    gaps = {}
+    for k in (0, 4):
+        cfg = BYOLConfig(channels=[4, 8], feature_dim=6, keypoints=k)
+        f = FrameEncoder(cfg, rngs=nnx.Rngs(0))(jnp.asarray(img))
+        assert f.shape == (2, 6)
+        gaps[k] = float(jnp.linalg.norm(f[0] - f[1]) / jnp.linalg.norm(f[0]))
+    assert gaps[4] > 3 * gaps[0], gaps

@@ -29,6 +29,7 @@ from flax import nnx
 
 from exumi_jax.batch import TACTILE_HISTORY
 from exumi_jax.models import prng
+from exumi_jax.models.layers import feature_grid, spatial_keypoints
 from exumi_jax.models.prng import conv_kernel_init
 from exumi_jax.models.vae import _groups, _levels
 
@@ -40,7 +41,10 @@ class BYOLConfig:
     """Attributes: channels per level of the conv encoder (a stride-2 conv between levels),
     ResBlocks per level, feature_dim D of ``encode_tactile``; projector / predictor widths;
     target_decay (the EMA of the target weights per step); the augmentation strengths
-    (noise std, gain and brightness ranges in [0, 1] image units, blur probability)."""
+    (noise std, gain and brightness ranges in [0, 1] image units, blur probability);
+    keypoints: with K > 0 the feature reads out the last feature map's mean *and* K
+    spatial-softmax keypoints (where things are on the pad, which the mean discards: a peg's
+    place along the pad); 0 = the mean only, as BYOL pretraining uses it."""
 
     channels: list[int] = field(default_factory=lambda: [16, 32, 64])
     blocks: int = 1
@@ -52,6 +56,7 @@ class BYOLConfig:
     gain: float = 0.2
     brightness: float = 0.05
     blur_prob: float = 0.5
+    keypoints: int = 0
 
     def __post_init__(self) -> None:
         if not self.channels:
@@ -64,19 +69,25 @@ class BYOLConfig:
             raise ValueError(f"byol.target_decay must be in [0, 1), got {self.target_decay}")
         if not 0.0 <= self.blur_prob <= 1.0:
             raise ValueError(f"byol.blur_prob must be in [0, 1], got {self.blur_prob}")
+        if self.keypoints < 0:
+            raise ValueError(f"byol.keypoints must be >= 0, got {self.keypoints}")
         if min(self.noise_std, self.gain, self.brightness) < 0:
             raise ValueError("byol.noise_std, gain and brightness must be >= 0")
 
 
 class FrameEncoder(nnx.Module):
     """``(N, H, W, 3)`` -> ``(N, D)``: conv stem, ResBlock levels (GroupNorm, as the VAE's),
-    global average pool, a linear map to ``feature_dim``."""
+    global average pool (plus ``keypoints`` spatial-softmax points), a linear map to
+    ``feature_dim``."""
 
     def __init__(self, cfg: BYOLConfig, *, rngs: nnx.Rngs):
         self.stem = nnx.Conv(3, cfg.channels[0], (3, 3), kernel_init=conv_kernel_init, rngs=rngs)
         self.blocks, self.downs, c = _levels(cfg.channels, cfg.blocks, 2, rngs=rngs)
         self.norm = nnx.GroupNorm(c, num_groups=_groups(c), rngs=rngs)
-        self.out = nnx.Linear(c, cfg.feature_dim, rngs=rngs)
+        self.keypoints = cfg.keypoints
+        if cfg.keypoints:
+            self.attend = nnx.Linear(c, cfg.keypoints, rngs=rngs)
+        self.out = nnx.Linear(c + 2 * cfg.keypoints, cfg.feature_dim, rngs=rngs)
 
     def __call__(self, x: jax.Array) -> jax.Array:
         h = self.stem(x * 2.0 - 1.0)
@@ -85,7 +96,14 @@ class FrameEncoder(nnx.Module):
                 h = blk(h)
             if down is not None:
                 h = down(h)
-        return self.out(jnp.mean(jax.nn.silu(self.norm(h)), axis=(1, 2)))
+        h = jax.nn.silu(self.norm(h))
+        pooled = jnp.mean(h, axis=(1, 2))
+        if not self.keypoints:
+            return self.out(pooled)
+        n, hh, ww, _ = h.shape
+        tokens = rearrange(h, "n h w c -> n (h w) c")
+        points = spatial_keypoints(self.attend(tokens), feature_grid(hh, ww))
+        return self.out(jnp.concatenate([pooled, points], axis=-1))
 
 
 class Head(nnx.Module):

@@ -9,6 +9,7 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+from einops import rearrange
 from flax import nnx
 
 __all__ = [
@@ -20,6 +21,8 @@ __all__ = [
     "AdaLNBlock",
     "timestep_embedding",
     "modulate",
+    "spatial_keypoints",
+    "feature_grid",
 ]
 
 
@@ -83,6 +86,23 @@ def scan_frames(fn: Callable[[jax.Array], Any], frames: jax.Array, remat: bool) 
         return jax.tree.map(lambda o: o.reshape((b, t) + o.shape[1:]), out)
     outs = [jax.checkpoint(fn)(frames[:, i]) for i in range(t)]
     return jax.tree.map(lambda *o: jnp.stack(o, axis=1), *outs)
+
+
+def spatial_keypoints(logits: jax.Array, grid: jax.Array) -> jax.Array:
+    """Spatial softmax (Levine et al.; Diffusion Policy's image readout): the expected position
+    of each of K attention maps. ``logits (N, L, K)`` over ``L`` positions whose coordinates
+    in [-1, 1] are ``grid (L, 2)`` -> ``(N, 2K)``. Unlike mean pooling it keeps *where* a
+    feature is."""
+    attn = jax.nn.softmax(logits, axis=1)
+    return rearrange(jnp.einsum("nlk,ld->nkd", attn, grid), "n k d -> n (k d)")
+
+
+def feature_grid(h: int, w: int) -> jax.Array:
+    """``(h * w, 2)`` (x, y) centres of an ``h x w`` feature map's cells in [-1, 1], row-major."""
+    gy = (jnp.arange(h) + 0.5) / h * 2.0 - 1.0
+    gx = (jnp.arange(w) + 0.5) / w * 2.0 - 1.0
+    yy, xx = jnp.meshgrid(gy, gx, indexing="ij")
+    return jnp.stack([xx.ravel(), yy.ravel()], axis=-1)
 
 
 def timestep_embedding(t: jax.Array, dim: int, max_period: float = 10_000.0) -> jax.Array:

@@ -56,8 +56,10 @@ from exumi_jax.models.layers import (
     BlockStack,
     Mlp,
     TransformerBlock,
+    feature_grid,
     heads_first_attention,
     modulate,
+    spatial_keypoints,
     timestep_embedding,
 )
 from exumi_jax.models.prng import conv_kernel_init
@@ -162,9 +164,7 @@ class ViT(nnx.Module):
         self.keypoints = cfg.keypoints
         if cfg.keypoints:
             side = image_size // p
-            g = (jnp.arange(side) + 0.5) / side * 2.0 - 1.0
-            yy, xx = jnp.meshgrid(g, g, indexing="ij")
-            self.grid = nnx.Variable(jnp.stack([xx.ravel(), yy.ravel()], axis=-1))  # (L, 2)
+            self.grid = nnx.Variable(feature_grid(side, side))  # (L, 2)
             self.attend = nnx.Linear(w, cfg.keypoints, rngs=rngs)
             self.readout = nnx.Linear(w + 2 * cfg.keypoints, w, rngs=rngs)
 
@@ -174,9 +174,8 @@ class ViT(nnx.Module):
         pooled = jnp.mean(h, axis=1)
         if not self.keypoints:
             return pooled
-        attn = jax.nn.softmax(self.attend(h), axis=1)  # (N, L, K) over the patches
-        points = jnp.einsum("nlk,ld->nkd", attn, self.grid[...])  # (N, K, 2) in [-1, 1]
-        return self.readout(jnp.concatenate([pooled, rearrange(points, "n k d -> n (k d)")], -1))
+        points = spatial_keypoints(self.attend(h), self.grid[...])  # (N, 2K) in [-1, 1]
+        return self.readout(jnp.concatenate([pooled, points], -1))
 
 
 class DiTBlock(nnx.Module):
