@@ -142,3 +142,27 @@ def test_put_ball_records_how_close_the_ball_came_and_where_it_was_let_go():
     _, _, info = env.step(encode_action(env.tcp_pos, env.tcp_rot, 0.1)[None])
     assert info["closest_to_cup_m"] == pytest.approx(start, abs=1e-6)
     assert info["let_go_height_m"] == pytest.approx(env.tcp_pos[2] - env.ball.half_width, abs=2e-3)
+
+
+@pytest.mark.parametrize("task, attr", [("peg_in_hole", "offset"), ("put_ball", "dz")])
+def test_the_hidden_offset_is_linear_in_the_tactile_pixels_not_the_camera(task, attr):
+    """A ridge regression on the raw pixels at reset: the pads give the hidden offset almost
+    exactly, the camera does not (what a policy's touch encoder has to keep)."""
+    env = make_task(task, TaskConfig(tactile_resolution=32, rgb_resolution=32))
+    obs, y = {"tactile_combined": [], "camera0_rgb": []}, []
+    for seed in range(160):
+        o = env.reset(10_000 + seed)
+        for k in obs:
+            obs[k].append(o[k].astype(np.float64).ravel() / 255.0)
+        y.append(getattr(env, attr))
+    y = np.asarray(y)
+    r2 = {}
+    for k, rows in obs.items():
+        x = np.asarray(rows)
+        x = x - x[:120].mean(0)
+        w = np.linalg.solve(
+            x[:120].T @ x[:120] + 1.0 * np.eye(x.shape[1]), x[:120].T @ (y[:120] - y[:120].mean())
+        )
+        pred = x[120:] @ w + y[:120].mean()
+        r2[k] = 1.0 - np.mean((pred - y[120:]) ** 2) / np.var(y[120:])
+    assert r2["tactile_combined"] > 0.9 and r2["camera0_rgb"] < 0.3, (task, r2)
