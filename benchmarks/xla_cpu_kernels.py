@@ -6,8 +6,8 @@ Runs the same measurements twice in fresh processes: once with ``EXUMI_XLA_DEFAU
 own defaults) and once with :data:`exumi_jax.xla_flags.CPU_DEFAULTS`, and prints both side by
 side: 3 x 3 convolution forward / input gradient / weight gradient at the VAE's 224 x 224 x 128
 level, one VAE ResBlock forward + backward, the temporaries of a checkpointed ResBlock chain,
-the decoder's last upsampling conv (resize + 3 x 3 conv vs the phase-split 2 x 2 conv of
-``models.vae.upsample_conv``) and the attention core at the decoder's 1,591 tokens (flax's
+the decoder's last upsampling conv and the whole paper decoder (resize + 3 x 3 conv vs the
+phase-split 2 x 2 conv of ``models.vae.upsample_conv``) and the attention core at the decoder's 1,591 tokens (flax's
 einsum layout vs heads first).
 """
 
@@ -35,14 +35,25 @@ def _time(f, *args, n: int = 3) -> float:
     return best
 
 
+def _resize_conv(conv, h):
+    """The decoder's upsampling as it was: 2x nearest resize, then the 3 x 3 conv."""
+    import jax
+
+    b, hh, ww, c = h.shape
+    return conv(jax.image.resize(h, (b, 2 * hh, 2 * ww, c), "nearest"))
+
+
 def child() -> dict:
     import jax
     import jax.numpy as jnp
     from flax import nnx
 
     import exumi_jax  # noqa: F401  (applies the flags unless EXUMI_XLA_DEFAULTS=0)
+    import exumi_jax.models.vae as vae_mod
     from exumi_jax.models.layers import heads_first_attention
-    from exumi_jax.models.vae import ResBlock, upsample_conv
+    from exumi_jax.models.vae import VAE, ResBlock, VAEConfig, upsample_conv
+
+    phase_conv = upsample_conv
 
     out: dict = {}
     x = jax.random.normal(jax.random.key(0), (1, 224, 224, 128))
@@ -80,14 +91,24 @@ def child() -> dict:
     # same function as one 2 x 2 conv per output phase at 112 x 112 (models.vae.upsample_conv)
     up_graph, up_params = nnx.split(nnx.Conv(128, 128, (3, 3), rngs=nnx.Rngs(0)))
     low = jax.random.normal(jax.random.key(3), (1, 112, 112, 128))
-    for name, fn in (
-        ("resize_conv", lambda c, h: c(jax.image.resize(h, (1, 224, 224, 128), "nearest"))),
-        ("phase_conv", upsample_conv),
-    ):
+    for name, fn in (("resize_conv", _resize_conv), ("phase_conv", upsample_conv)):
         g = jax.jit(
             jax.grad(lambda p, h, f=fn: jnp.mean(f(nnx.merge(up_graph, p), h) ** 2), argnums=(0, 1))
         )
         out[f"upsample_224_{name}_fwd_bwd_ms"] = 1e3 * _time(g, up_params, low)
+    # the whole paper VAE decoder (one frame, 14 x 14 x 16 -> 224 x 224 x 3) with either
+    dec_graph, dec_params = nnx.split(
+        VAE(
+            VAEConfig(base_channels=128, channel_mult=[1, 1, 2, 2, 4], latent_channels=16),
+            rngs=nnx.Rngs(0),
+        ).decoder
+    )
+    z = jax.random.normal(jax.random.key(4), (1, 14, 14, 16))
+    for name, fn in (("resize_conv", _resize_conv), ("phase_conv", vae_mod.upsample_conv)):
+        vae_mod.upsample_conv = fn  # what Decoder.__call__ calls
+        g = jax.jit(jax.grad(lambda p, z: jnp.mean(nnx.merge(dec_graph, p)(z) ** 2)))
+        out[f"paper_decoder_{name}_fwd_bwd_ms"] = 1e3 * _time(g, dec_params, z)
+    vae_mod.upsample_conv = phase_conv
 
     q, k, v = (jax.random.normal(jax.random.key(i), (1, 1591, 12, 64)) for i in range(3))
     for name, fn in (("flax", nnx.dot_product_attention), ("heads_first", heads_first_attention)):
