@@ -310,7 +310,8 @@ def main() -> None:
                 for name, ref_s, ref_gb in (("fp32", 110.0, 24.86), ("bf16", 54.1, 19.97)):
                     print(
                         f"vs reference PyTorch {name} ({ref_s:g} s, {ref_gb:.1f} GB per batch-1 "
-                        f"step): {ref_s / r['median_step_s']:.1f}x faster, "
+                        f"step on the Intel reference machine; the speed ratio means something "
+                        f"only on that machine): {ref_s / r['median_step_s']:.1f}x faster, "
                         f"{ref_gb / max(r['peak_rss_gb'], 1e-9):.1f}x less memory"
                     )
     if args.breakdown:
