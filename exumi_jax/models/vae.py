@@ -12,7 +12,6 @@ from dataclasses import dataclass, field
 
 import jax
 import jax.numpy as jnp
-from einops import rearrange
 from flax import nnx
 
 from exumi_jax.models import prng
@@ -142,8 +141,8 @@ def upsample_conv(conv: nnx.Conv, h: jax.Array) -> jax.Array:
 
     Each output pixel of a 3 x 3 conv over a nearest-upsampled map sees only a 2 x 2 window of
     the input (its four phases, even / odd row x column, see different windows), whose taps are
-    sums of the 3 x 3 kernel's taps. So one 2 x 2 conv with 4 C_out outputs on the input padded
-    by one pixel, then interleaving the phases, is the same function of the same parameters
+    sums of the 3 x 3 kernel's taps. So four 2 x 2 convs (one per phase, each padded on the side
+    its window reaches over), interleaved by one reshape, are the same function of the same parameters
     (up to float rounding) at 16 instead of 36 multiply-adds per output pixel and channel pair,
     and without the upsampled input in memory (paper decoder: 37 -> 17 GFLOP per frame).
     """
@@ -151,16 +150,19 @@ def upsample_conv(conv: nnx.Conv, h: jax.Array) -> jax.Array:
     kernel, bias = conv.kernel[...], conv.bias[...] if conv.bias is not None else None
     h, kernel, bias = conv.promote_dtype((h, kernel, bias), dtype=conv.dtype)
     taps = jnp.asarray(_PHASE_TAPS, kernel.dtype)
-    k2 = jnp.einsum("aiy,cjx,yxdo->ijdaco", taps, taps, kernel)
-    k2 = rearrange(k2, "i j d a c o -> i j d (a c o)")
-    y = jax.lax.conv_general_dilated(
-        jnp.pad(h, ((0, 0), (1, 1), (1, 1), (0, 0))), k2, (1, 1), "VALID",
-        dimension_numbers=("NHWC", "HWIO", "NHWC"),
-    )  # fmt: skip
-    y = rearrange(y, "b h w (a c o) -> b a c h w o", a=2, c=2)
-    # phase (a, c) of output pixel (2i + a, 2j + c) is window (i + a, j + c) of the padded input
-    rows = [jnp.stack([y[:, a, c, a : a + hh, c : c + ww] for c in (0, 1)], 1) for a in (0, 1)]
-    out = rearrange(jnp.stack(rows, 1), "b a c h w o -> b (h a) (w c) o")
+    k2 = jnp.einsum("aiy,cjx,yxdo->acijdo", taps, taps, kernel)  # (2, 2, 2, 2, C_in, C_out)
+
+    def phase(a: int, c: int) -> jax.Array:
+        # phase (a, c) of output pixel (2i + a, 2j + c) sees input rows i - 1 + a .. i + a
+        # (and columns likewise): pad one pixel before for phase 0, after for phase 1
+        pad = ((1 - a, a), (1 - c, c))
+        return jax.lax.conv_general_dilated(
+            h, k2[a, c], (1, 1), pad, dimension_numbers=("NHWC", "HWIO", "NHWC")
+        )  # (B, H, W, C_out)
+
+    # (B, H, 2, W, 2, C_out) -> (B, 2H, 2W, C_out) is a plain reshape: one interleaved copy
+    rows = [jnp.stack([phase(a, 0), phase(a, 1)], axis=3) for a in (0, 1)]
+    out = jnp.stack(rows, axis=2).reshape(b, 2 * hh, 2 * ww, -1)
     return out if bias is None else out + bias
 
 
