@@ -100,9 +100,8 @@ class FrameEncoder(nnx.Module):
         pooled = jnp.mean(h, axis=(1, 2))
         if not self.keypoints:
             return self.out(pooled)
-        n, hh, ww, _ = h.shape
-        tokens = rearrange(h, "n h w c -> n (h w) c")
-        points = spatial_keypoints(self.attend(tokens), feature_grid(hh, ww))
+        grid = feature_grid(*h.shape[1:3])
+        points = spatial_keypoints(self.attend(rearrange(h, "n h w c -> n (h w) c")), grid)
         return self.out(jnp.concatenate([pooled, points], axis=-1))
 
 

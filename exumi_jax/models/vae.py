@@ -142,9 +142,9 @@ def upsample_conv(conv: nnx.Conv, h: jax.Array) -> jax.Array:
     Each output pixel of a 3 x 3 conv over a nearest-upsampled map sees only a 2 x 2 window of
     the input (its four phases, even / odd row x column, see different windows), whose taps are
     sums of the 3 x 3 kernel's taps. So four 2 x 2 convs (one per phase, each padded on the side
-    its window reaches over), interleaved by one reshape, are the same function of the same parameters
-    (up to float rounding) at 16 instead of 36 multiply-adds per output pixel and channel pair,
-    and without the upsampled input in memory (paper decoder: 37 -> 17 GFLOP per frame).
+    its window reaches over), interleaved by one reshape, are the same function of the same
+    parameters (up to float rounding) at 16 instead of 36 multiply-adds per output pixel and
+    channel pair, without the upsampled input in memory (paper decoder: 37 -> 17 GFLOP a frame).
     """
     b, hh, ww, _ = h.shape
     kernel, bias = conv.kernel[...], conv.bias[...] if conv.bias is not None else None
