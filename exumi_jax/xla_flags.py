@@ -22,7 +22,7 @@ from __future__ import annotations
 import os
 from importlib import metadata
 
-__all__ = ["CPU_DEFAULTS", "ONE_CORE", "apply_cpu_defaults", "add_flags"]
+__all__ = ["CPU_DEFAULTS", "ONE_CORE", "apply_cpu_defaults", "add_flags", "pinned_jaxlib"]
 
 CPU_DEFAULTS = {
     "xla_cpu_enable_concurrency_optimized_scheduler": "false",
@@ -38,14 +38,17 @@ _JAXLIB_MINOR = "0.10."
 def apply_cpu_defaults(environ: dict | None = None) -> list[str]:
     """Add the missing :data:`CPU_DEFAULTS` to ``XLA_FLAGS``; returns the flags it added."""
     env = os.environ if environ is None else environ
-    if env.get("EXUMI_XLA_DEFAULTS", "1") == "0":
-        return []
-    try:
-        if not metadata.version("jaxlib").startswith(_JAXLIB_MINOR):
-            return []
-    except metadata.PackageNotFoundError:
+    if env.get("EXUMI_XLA_DEFAULTS", "1") == "0" or not pinned_jaxlib():
         return []
     return add_flags(CPU_DEFAULTS, env)
+
+
+def pinned_jaxlib() -> bool:
+    """Whether the installed jaxlib is the pinned minor version, whose XLA knows these flags."""
+    try:
+        return metadata.version("jaxlib").startswith(_JAXLIB_MINOR)
+    except metadata.PackageNotFoundError:
+        return False
 
 
 def add_flags(flags: dict[str, str], environ: dict | None = None) -> list[str]:

@@ -42,9 +42,11 @@ def test_block_stack_is_the_blocks_in_order_and_remat_changes_nothing():
     stack.save_dots = True
     g_saved, dots_saved = nnx.grad(loss)(stack, x), dots_in_grad()
     np.testing.assert_allclose(stack(x), want, rtol=1e-5, atol=1e-5)
+    # atol: the key projection's bias has an exact zero gradient (softmax ignores a shift
+    # shared by all keys), so its entries are rounding noise of ~1e-6 in any order of the sums
     for g in (g_remat, g_saved):
         for a, b in zip(jax.tree.leaves(g_plain), jax.tree.leaves(g), strict=True):
-            np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6)
+            np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
     # remat recomputes the dense matmuls whose outputs the backward pass needs (q, k, v, out,
     # the first MLP layer: all but the last, which feeds only the residual sum) and attention's
     # 2; saving the dense outputs leaves only attention's to recompute

@@ -324,7 +324,8 @@ def test_a_one_episode_dataset_trains_without_validation(tmp_path, capsys):
     generate_dataset(
         one, SyntheticConfig(episodes=1, seed=1, resolution=16, episode_seconds=3.0), progress=False
     )
-    res = run(make_cfg(one, tmp_path / "run", max_steps=2), progress=False)
+    # stopped at 2 of the 8 steps the other tests train: the same compiled train step
+    res = run(make_cfg(one, tmp_path / "run"), progress=False, stop_at=2)
     assert res["step"] == 2 and res["eval"] == {}
     assert "1 episode(s), no validation split" in capsys.readouterr().out
     assert all("val/mse" not in r for r in rows(tmp_path / "run"))

@@ -36,7 +36,9 @@ def data(tmp_path_factory):
 
 def make_cfg(data, run_dir, **trainer):
     t = {
-        "max_steps": 6,
+        # 8 steps with these settings, as tests/test_run_dir.py trains: one compiled train step
+        # for both files (the learning-rate schedule is part of the compiled program)
+        "max_steps": 8,
         "batch_size": 4,
         "eval_every": 1000,
         "checkpoint_every": 1000,
@@ -173,33 +175,33 @@ def test_trained_model_uses_actions_history_and_rgb(trained, data):
 
 
 @pytest.fixture(scope="module")
-def six_steps(data, tmp_path_factory):
-    """``(run dir, result with the final state)`` of 6 steps in one go: the straight run of the
+def eight_steps(data, tmp_path_factory):
+    """``(run dir, result with the final state)`` of 8 steps in one go: the straight run of the
     resume test and the run that load_run and the encoder export read."""
-    run_dir = tmp_path_factory.mktemp("six") / "a"
+    run_dir = tmp_path_factory.mktemp("eight") / "a"
     return run_dir, run(make_cfg(data, run_dir), progress=False, return_state=True)
 
 
-def test_resume_continues_exactly(data, six_steps, tmp_path):
-    """6 steps in one go == 3 steps, stop, resume, 3 steps: the train losses, the eval row, and
+def test_resume_continues_exactly(data, eight_steps, tmp_path):
+    """8 steps in one go == 3 steps, stop, resume, 5 steps: the train losses, the eval row, and
     the final parameters, EMA, optimizer state, step and RNG."""
-    a_dir = six_steps[0]
+    a_dir = eight_steps[0]
     run(make_cfg(data, tmp_path / "b"), progress=False, stop_at=3)
     assert final_state(tmp_path / "b")[0] == 3
     run(make_cfg(data, tmp_path / "b"), progress=False)
     la = [(r["step"], r["train/loss"]) for r in rows(a_dir) if "train/loss" in r]
     lb = [(r["step"], r["train/loss"]) for r in rows(tmp_path / "b") if "train/loss" in r]
-    assert [s for s, _ in la] == [1, 2, 3, 4, 5, 6] == [s for s, _ in lb]
+    assert [s for s, _ in la] == [1, 2, 3, 4, 5, 6, 7, 8] == [s for s, _ in lb]
     np.testing.assert_allclose([v for _, v in la], [v for _, v in lb], rtol=1e-6)
     # the eval at the end uses the EMA weights: it only matches if the EMA was restored
     ea = [r for r in rows(a_dir) if "val/mse" in r]
     eb = [r for r in rows(tmp_path / "b") if "val/mse" in r]
-    assert [r["step"] for r in ea] == [6] == [r["step"] for r in eb]
+    assert [r["step"] for r in ea] == [8] == [r["step"] for r in eb]
     for key in ("val/mse", "val/mse_shuffled_actions"):
         np.testing.assert_allclose(ea[0][key], eb[0][key], rtol=1e-6, err_msg=key)
     sa, a = final_state(a_dir)
     sb, b = final_state(tmp_path / "b")
-    assert sa == sb == 6 and int(a["step"]) == int(b["step"]) == 6
+    assert sa == sb == 8 and int(a["step"]) == int(b["step"]) == 8
     np.testing.assert_array_equal(a["rng"], b["rng"])
     for part in ("params", "ema", "opt_state"):
         xs, ys = jax.tree.leaves(a[part]), jax.tree.leaves(b[part])
@@ -212,15 +214,15 @@ def test_resume_continues_exactly(data, six_steps, tmp_path):
     assert float(optax.global_norm(a["opt_state"])) > 0
 
 
-def test_tpp_predictions_and_the_predictions_notebook(data, six_steps, tmp_path):
+def test_tpp_predictions_and_the_predictions_notebook(data, eight_steps, tmp_path):
     """``tpp_predictions`` reads the run's validation chunks and predicts them; the notebook
     (``notebooks/03_tpp_predictions.ipynb``) draws them (``pytest -k notebook`` runs it)."""
     from exumi_jax.training.analysis import tpp_predictions
 
-    run_dir = six_steps[0]
+    run_dir = eight_steps[0]
     p = tpp_predictions(run_dir, batches=1, batch_size=5)
     b = len(p.true)
-    assert 0 < b <= 5 and p.step == 6
+    assert 0 < b <= 5 and p.step == 8
     assert (
         p.history.shape == (b, 4, 16, 16, 3)
         and p.pred.shape == p.pred_shuffled.shape == p.true.shape
@@ -233,23 +235,23 @@ def test_tpp_predictions_and_the_predictions_notebook(data, six_steps, tmp_path)
     assert np.isfinite(p.pred).all() and 0 <= p.pred.min() and p.pred.max() <= 1
     nb = run_notebook("03_tpp_predictions", {"run": str(run_dir), "batches": 1}, tmp_path)
     text, images = notebook_outputs(nb)
-    assert "at step 6: " in text and "x persistence" in text
+    assert "at step 8: " in text and "x persistence" in text
     assert images >= 2  # the prediction panel and the per-step curve (and curves if evaluated)
 
 
-def test_load_run_gives_the_trained_ema_model(data, six_steps, tmp_path):
-    r, res = six_steps
+def test_load_run_gives_the_trained_ema_model(data, eight_steps, tmp_path):
+    r, res = eight_steps
     cfg = make_cfg(data, r)
     model, normalizer, loaded = load_run(r)
     assert loaded == cfg
     meta = ocp.CheckpointManager(r / "checkpoints").restore(
-        6, args=ocp.args.Composite(meta=ocp.args.JsonRestore())
+        8, args=ocp.args.Composite(meta=ocp.args.JsonRestore())
     )["meta"]
     assert normalizer.to_dict() == meta["action_stats"]
     history = jax.random.uniform(jax.random.key(5), (3, 4, 16, 16, 3))
     want = model_with_params(cfg, res["state"]["ema"]).encode_tactile(history)
     np.testing.assert_array_equal(model.encode_tactile(history), want)
-    # the EMA weights, not the raw parameters (they differ after 6 steps)
+    # the EMA weights, not the raw parameters (they differ after 8 steps)
     raw = model_with_params(cfg, res["state"]["params"]).encode_tactile(history)
     assert not np.allclose(raw, want)
     with pytest.raises(FileNotFoundError, match="no checkpoint at step 7"):
