@@ -128,9 +128,10 @@ def breakdown(model_cfg: dict, dtype: str, batch: int = 1) -> dict:
     }
 
 
-def child(
-    model_name: str, batch: int, steps: int, dtype: str, mu_dtype: str, sets: list[str] = ()
-) -> dict:
+def setup(model_name: str, batch: int, dtype: str, mu_dtype: str, sets: list[str] = ()):
+    """The batch-``batch`` train step of ``configs/model/MODEL_NAME.yaml`` on random data, as the
+    training loop builds it: ``(jitted step, state, batch, parameter count, RSS after init)``.
+    """
     import jax
     import jax.numpy as jnp
     import numpy as np
@@ -141,8 +142,7 @@ def child(
     from exumi_jax.training.state import OptimConfig, init_state, make_optimizer
     from exumi_jax.training.step import ModelBinder, make_train_step
 
-    model_cfg = _model_cfg(model_name, sets)
-    cfg, model = _build(model_cfg, dtype)
+    cfg, model = _build(_model_cfg(model_name, sets), dtype)
     r, rr, a = cfg.model.resolution, cfg.model.rgb_resolution, cfg.pipeline.num_actions
     rng = np.random.default_rng(0)
     batch_np = {
@@ -158,7 +158,7 @@ def child(
     graphdef, rest, state = init_state(model, tx, 0)
     del model
     release_host_memory(clear_jax_caches=True)  # as the training loop does after init
-    rss = {"init": rss_gb()[0]}
+    rss_init = rss_gb()[0]
     step = make_train_step(
         ModelBinder(graphdef, template, rest),
         tx,
@@ -166,6 +166,20 @@ def child(
         jnp.bfloat16 if dtype == "bfloat16" else jnp.float32,
     )
     b = {k: jnp.asarray(v) for k, v in batch_np.items()}
+    return step, state, b, n_params, rss_init
+
+
+def child(
+    model_name: str, batch: int, steps: int, dtype: str, mu_dtype: str, sets: list[str] = ()
+) -> dict:
+    import jax
+    import jax.numpy as jnp
+
+    from exumi_jax.training.memory import release_host_memory, rss_gb
+
+    model_cfg = _model_cfg(model_name, sets)
+    step, state, b, n_params, rss_init = setup(model_name, batch, dtype, mu_dtype, sets)
+    rss = {"init": rss_init}
     t0 = time.perf_counter()
     compiled = step.lower(state, b).compile()
     compile_s = time.perf_counter() - t0

@@ -236,10 +236,12 @@ class TPP(nnx.Module):
             if cfg.use_rgb
             else jnp.broadcast_to(self.null_rgb[...], (b, cfg.fusion.width))
         )
-        enc = self.fusion.encode(
-            hist_tokens, h_off, batch["actions"], rgb, cfg.use_history, cfg.use_action, mask_key
-        )
-        return self.fusion.decode(enc, f_off)
+        with jax.named_scope("fusion_encoder"):
+            enc = self.fusion.encode(
+                hist_tokens, h_off, batch["actions"], rgb, cfg.use_history, cfg.use_action, mask_key
+            )
+        with jax.named_scope("fusion_decoder"):
+            return self.fusion.decode(enc, f_off)
 
     # ------------------------------------------------------------------ targets
     @property
@@ -295,15 +297,18 @@ class TPP(nnx.Module):
         hist, fut = batch["tactile_history"], batch["tactile_future"]
         # history latents carry gradients (conditioning + the VAE's own losses); the future
         # latents are diffusion targets only, so they are encoded without a backward pass
-        mean_h, logvar_h = self._encode_frames(hist)
-        mean_f, _ = jax.lax.stop_gradient(self._encode_frames(fut))
+        with jax.named_scope("vae_encode_history"):  # names for profiles and memory dumps
+            mean_h, logvar_h = self._encode_frames(hist)
+        with jax.named_scope("vae_encode_future"):
+            mean_f, _ = jax.lax.stop_gradient(self._encode_frames(fut))
         # the VAE's own reconstruction on a random subset of the history frames: the decoder at
         # full resolution is the most expensive part of the step; over steps every frame is seen
         nh = HISTORY_FRAMES
         nv = cfg.vae_recon_frames if 0 < cfg.vae_recon_frames < nh else nh
         pick = jax.random.permutation(k_pick, nh)[:nv]
         z_h = VAE.sample(mean_h[:, pick], logvar_h[:, pick], jax.random.fold_in(k_z, 1))
-        vae_recon = jnp.mean(jnp.square(self._decode_frames(z_h) - hist[:, pick]))
+        with jax.named_scope("vae_reconstruction"):
+            vae_recon = jnp.mean(jnp.square(self._decode_frames(z_h) - hist[:, pick]))
         kl = kl_divergence(
             rearrange(mean_h, "b t h w c -> (b t) h w c"),
             rearrange(logvar_h, "b t h w c -> (b t) h w c"),
@@ -320,7 +325,8 @@ class TPP(nnx.Module):
         t = jax.random.randint(k_t, (b,), 0, cfg.diffusion.train_steps)
         noise = prng.normal(k_noise, x0.shape)
         x_t = self.schedule.q_sample(x0, t, noise)
-        out = self.head(x_t, t, cond)
+        with jax.named_scope("diffusion_head"):
+            out = self.head(x_t, t, cond)
         pred_type = cfg.diffusion.prediction
         goal = noise if pred_type == "eps" else self.schedule.velocity(x0, t, noise)
         diffusion = jnp.mean(jnp.square(out - goal))
@@ -330,7 +336,8 @@ class TPP(nnx.Module):
         nr = cfg.recon_frames if 0 < cfg.recon_frames < nf else nf
         fr = jax.random.permutation(k_rec, nf)[:nr]
         z_hat = self.target_to_latents(self.from_tokens(x0_hat, nf)[:, fr] * scale, z_cur)
-        pred = self.decode_prediction(z_hat, z_cur, hist[:, CURRENT : CURRENT + 1])
+        with jax.named_scope("decode_prediction"):
+            pred = self.decode_prediction(z_hat, z_cur, hist[:, CURRENT : CURRENT + 1])
         per_sample = jnp.mean(jnp.square(pred - fut[:, fr]), axis=(1, 2, 3, 4))
         # eps: weight by ab, the high-noise estimates divide by sqrt(ab) ~ 0 and are hopeless;
         # v: the estimate is bounded, and at high noise it is the condition's best guess
