@@ -125,20 +125,20 @@ def analyse(dump: Path, top: int) -> None:
         f"{top_of_block[t_top] / gb:.2f} GB is first reached at {t_top}, with "
         f"{live[t_top] / gb:.2f} GB live there"
     )
+
+    def live_at(t: int) -> list[str]:
+        return [nm for nm in buffers if ranges[nm][0] <= t <= ranges[nm][1]]
+
     for label, t in (("the live peak", t_peak), ("the block's top", t_top)):
-        here = [(nm, *buffers[nm]) for nm in buffers if ranges[nm][0] <= t <= ranges[nm][1]]
         table = collections.defaultdict(float)
-        for nm, size, *_ in here:
+        for nm in live_at(t):
             op = op_names.get(nm, "")
-            table[(part_of(op), kind_of(op))] += size
+            table[(part_of(op), kind_of(op))] += buffers[nm][0]
         print(f"\nlive at {label} ({t}), GB by part of the model and kind:")
         for (part, kind), size in sorted(table.items(), key=lambda kv: -kv[1]):
             if size >= 1e6:
                 print(f"  {size / gb:6.3f}  {part:20s} {kind}")
-    here = sorted(
-        (nm for nm in buffers if ranges[nm][0] <= t_peak <= ranges[nm][1]),
-        key=lambda nm: -buffers[nm][0],
-    )
+    here = sorted(live_at(t_peak), key=lambda nm: -buffers[nm][0])
     print(f"\nthe {top} largest buffers live at the peak:")
     for nm in here[:top]:
         size, _, shape = buffers[nm]
@@ -148,7 +148,7 @@ def analyse(dump: Path, top: int) -> None:
         print(f"  {size / 1e6:7.1f} MB  {a:5d}-{b:5d}  {shape:28s} {op}")
     # the profile over the schedule, 24 bins: max live GB per bin
     bins = 24
-    width = max(1, n // bins)
+    width = max(1, -(-n // bins))  # ceil: exactly `bins` bins
     prof = [max(live[i : i + width]) / gb for i in range(0, n, width)]
     print("\nlive GB over the schedule (max per 1/24): " + " ".join(f"{x:.2f}" for x in prof))
 

@@ -25,11 +25,9 @@ os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
 _TEST_XLA_FLAGS = {"xla_cpu_use_fusion_emitters": "false"}
 if os.environ.get("EXUMI_TEST_OPTIMIZE", "0") != "1":
     os.environ.setdefault("JAX_DISABLE_MOST_OPTIMIZATIONS", "1")
-    from exumi_jax.xla_flags import pinned_jaxlib
+    from exumi_jax.xla_flags import add_flags, pinned_jaxlib
 
     if pinned_jaxlib():
-        from exumi_jax.xla_flags import add_flags
-
         add_flags(_TEST_XLA_FLAGS)
 from pathlib import Path  # noqa: E402
 
