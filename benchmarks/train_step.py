@@ -187,12 +187,13 @@ def child(
     rss["compiled"] = rss_gb()[0]
     release_host_memory()  # as the training loop does after its first step
     rss["trimmed"] = rss_gb()[0]
-    times = []
+    times, losses = [], []
     for _ in range(steps):
         t0 = time.perf_counter()
         state, metrics = compiled(state, b)
         jax.block_until_ready(metrics["loss"])
         times.append(time.perf_counter() - t0)
+        losses.append(float(metrics["loss"]))
     # matmul ceiling of this machine in the same process
     n = 2048
     x = jnp.ones((n, n), jnp.float32)
@@ -216,6 +217,7 @@ def child(
         "params_M": n_params / 1e6,
         "compile_s": compile_s,
         "median_step_s": med,
+        "losses": losses,
         "samples_per_s": batch / med,
         "peak_rss_gb": peak_rss_gb,
         "xla_temp_gb": temp_gb,
@@ -315,6 +317,8 @@ def main() -> None:
             f"  RSS: after init {st['init']:.2f} GB, compiled {st['compiled']:.2f}, "
             f"trimmed {st['trimmed']:.2f}, after the steps {st['steps']:.2f}; Adam mu {r['mu_dtype']}"
         )
+        # same seed, init and batch: a change of schedule or memory layout must not move these
+        print("  losses of the steps: " + " ".join(f"{x:.6f}" for x in r["losses"]))
     if args.model == "paper":
         for r in results:
             if r["batch"] == 1:

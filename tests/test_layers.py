@@ -1,3 +1,5 @@
+import re
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -31,10 +33,14 @@ def test_block_stack_is_the_blocks_in_order_and_remat_changes_nothing():
     def loss(m, x):
         return jnp.sum(jnp.sin(m(x)))
 
-    def dots_in_grad() -> int:  # matmuls the gradient's program runs (recomputed ones too)
+    def dots_in_grad() -> int:
+        # matmuls in the compiled gradient program (recomputed ones too, after XLA's dead-code
+        # elimination): the plain stack is unrolled (3 copies of a block), the remat one a
+        # rolled loop (a forward body and a backward body, each once)
         graphdef, state = nnx.split(stack)
         grad = jax.grad(lambda s, x: loss(nnx.merge(graphdef, s), x))
-        return str(jax.make_jaxpr(grad)(state, x)).count("dot_general")
+        hlo = jax.jit(grad).lower(state, x).compile().as_text()
+        return len(re.findall(r" dot\(", hlo))
 
     g_plain, dots_plain = nnx.grad(loss)(stack, x), dots_in_grad()
     stack.remat = True
@@ -50,7 +56,7 @@ def test_block_stack_is_the_blocks_in_order_and_remat_changes_nothing():
     # remat recomputes the dense matmuls whose outputs the backward pass needs (q, k, v, out,
     # the first MLP layer: all but the last, which feeds only the residual sum) and attention's
     # 2; saving the dense outputs leaves only attention's to recompute
-    assert dots_remat == dots_plain + 7 and dots_saved == dots_plain + 2, (
+    assert dots_remat == dots_plain // 3 + 7 and dots_saved == dots_plain // 3 + 2, (
         dots_plain, dots_remat, dots_saved,
     )  # fmt: skip
 
@@ -65,24 +71,59 @@ def test_block_stack_with_a_condition_and_zero_depth():
     )
 
 
-def test_scan_frames_equals_the_batched_call_with_gradients():
-    conv = nnx.Conv(3, 5, (3, 3), rngs=nnx.Rngs(0))
-    frames = jax.random.normal(jax.random.key(3), (2, 3, 9, 7, 3))
+def test_block_stack_remat_with_a_condition_has_the_plain_gradients():
+    """The remat stack's written-out backward pass (layers._scan_remat_tied) against the
+    unrolled one: gradients w.r.t. the stacked parameters, the input and the condition."""
+    x = jax.random.normal(jax.random.key(1), (2, 5, 8))
+    c = jax.random.normal(jax.random.key(2), (2, 5, 8))
+    stack = BlockStack(lambda r: AdaLNBlock(8, rngs=r), 3, rngs=nnx.Rngs(1))
+    graphdef, state = nnx.split(stack)
+    # AdaLN's modulation starts at zero (a zero gradient for most weights): random weights
+    leaves, tree = jax.tree.flatten(state)
+    keys = jax.random.split(jax.random.key(3), len(leaves))
+    state = jax.tree.unflatten(
+        tree, [0.3 * jax.random.normal(k, v.shape) for k, v in zip(keys, leaves, strict=True)]
+    )
 
-    def fn(x):
-        return conv(x), jnp.mean(x, axis=(1, 2))
+    def grads(remat: bool):
+        def loss(s, x, c):
+            m = nnx.merge(graphdef, s)
+            m.remat = remat
+            return jnp.sum(jnp.sin(m(x, c)))
 
-    a = scan_frames(fn, frames, remat=False)
-    b = scan_frames(fn, frames, remat=True)
-    assert a[0].shape == (2, 3, 9, 7, 5) and a[1].shape == (2, 3, 3)
+        return jax.grad(loss, argnums=(0, 1, 2))(state, x, c)
+
+    for a, b in zip(jax.tree.leaves(grads(False)), jax.tree.leaves(grads(True)), strict=True):
+        assert np.abs(a).max() > 0
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
+
+
+def test_scan_frames_remat_equals_the_batched_call_with_gradients():
+    """Per-frame remat with the tied backward pass (a pytree output, as the VAE encoder's
+    ``(mean, logvar)``): the values and the gradients w.r.t. parameters and frames of the
+    batched call."""
+    block = ResBlock(3, 5, rngs=nnx.Rngs(1))
+    graphdef, params = nnx.split(block)
+    frames = jax.random.normal(jax.random.key(4), (2, 3, 9, 7, 3))
+    weights = jax.random.normal(jax.random.key(5), (2, 3, 9, 7, 5))
+
+    def fn(m, x):
+        return m(x), jnp.mean(x, axis=(1, 2))
+
+    def loss(p, f, remat):
+        out = scan_frames(nnx.merge(graphdef, p), fn, f, remat)
+        return jnp.sum(weights * jnp.tanh(out[0])) + jnp.sum(out[1] ** 2), out
+
+    (la, a), ga = jax.value_and_grad(loss, argnums=(0, 1), has_aux=True)(params, frames, False)
+    (lb, b), gb = jax.value_and_grad(loss, argnums=(0, 1), has_aux=True)(params, frames, True)
+    assert b[0].shape == (2, 3, 9, 7, 5) and b[1].shape == (2, 3, 3)
     for u, v in zip(a, b, strict=True):
         np.testing.assert_allclose(u, v, rtol=1e-5, atol=1e-6)
-    np.testing.assert_allclose(a[0][1, 2], conv(frames[1, 2][None])[0], rtol=1e-5, atol=1e-6)
-    grad = [
-        jax.grad(lambda f, r=r: jnp.sum(scan_frames(fn, f, r)[0] ** 2))(frames)
-        for r in (False, True)
-    ]
-    np.testing.assert_allclose(grad[0], grad[1], rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(la, lb, rtol=1e-5)
+    np.testing.assert_allclose(b[0][1, 2], block(frames[1, 2][None])[0], rtol=1e-5, atol=1e-6)
+    for u, v in zip(jax.tree.leaves(ga), jax.tree.leaves(gb), strict=True):
+        assert np.abs(v).max() > 0
+        np.testing.assert_allclose(u, v, rtol=1e-4, atol=1e-5)
 
 
 def test_checkpoints_hold_less_memory_under_the_project_xla_flags():

@@ -370,3 +370,39 @@ def test_vae_warmup_trains_only_the_vae_until_its_last_step():
         assert (_norm(g["head"]) > 0) == joint, step
     with pytest.raises(ValueError, match="vae_warmup_steps must be >= 0"):
         tiny_cfg(vae_warmup_steps=-1)
+
+
+def test_vae_remat_changes_neither_the_values_nor_the_gradients():
+    """``vae.remat`` (per-frame remat with a tied backward pass, layers.scan_frames) is a
+    memory schedule, not a different model: the history encoding and the pixel-residual
+    prediction (both decodes in one call) and their gradients match the plain call."""
+    batch = make_batch(seed=7)
+    hist = batch["tactile_history"]
+    out = []
+    for remat in (False, True):
+        cfg = tiny_cfg()
+        cfg.vae.remat = remat
+        graphdef, params, rest = nnx.split(TPP(cfg, rngs=nnx.Rngs(4)), nnx.Param, ...)
+
+        def f(p, graphdef=graphdef, rest=rest):
+            m = nnx.merge(graphdef, p, rest)
+            mean, logvar = m._encode_frames(hist)
+            z_cur = mean[:, 3:4]
+            pred = m.decode_prediction(mean[:, 1:3] + 0.1, z_cur, hist[:, 3:4])
+            value = jnp.sum(jnp.sin(pred)) + jnp.sum(mean**2) + jnp.sum(jnp.cos(logvar))
+            return value, pred
+
+        out.append(jax.jit(jax.value_and_grad(f, has_aux=True))(params))
+    ((va, pa), ga), ((vb, pb), gb) = out
+    assert pb.shape == (3, 2, 20, 20, 3)
+    np.testing.assert_allclose(va, vb, rtol=1e-5)
+    np.testing.assert_allclose(pa, pb, rtol=1e-5, atol=1e-5)
+    leaves_a, leaves_b = jax.tree.leaves(ga["vae"]), jax.tree.leaves(gb["vae"])
+    assert len(leaves_a) == len(leaves_b)
+    # atol: float32 rounding of large sums in another order, on the scale of the largest
+    # gradient; the decoder's output bias cancels in D(z_future) - D(z_current), so its exact
+    # gradient is zero and what both compute is that rounding noise
+    scale = max(np.abs(u).max() for u in leaves_a)
+    for u, v in zip(leaves_a, leaves_b, strict=True):
+        np.testing.assert_allclose(u, v, rtol=1e-3, atol=3e-5 * scale)
+    assert all(np.abs(v).max() > 1e-3 * scale for v in jax.tree.leaves(gb["vae"]["encoder"]))

@@ -1,8 +1,8 @@
 # The paper's shapes: 224 x 224 tactile, KL-F16 VAE (14 x 14 x 16 latents, 128 base channels),
 # 12 + 12 transformer layers of width 768, per-token MLP head 6 x 1024.
 # memory: fusion.remat recomputes each transformer layer inside a rolled lax.scan, vae.remat each
-# tactile frame's VAE pass (one frame's activations at a time in the backward pass); on CPU the
-# latter relies on the memory-minimising scheduler set by exumi_jax/xla_flags.py
+# tactile frame's VAE pass (one frame's activations at a time in the backward pass); both write
+# their backward pass out so that its order is fixed by data dependencies (models/layers.py)
 # per step: the pixel loss on 1 random future frame and the VAE's own loss on 1 history frame
 # (every frame is covered over steps); the full-resolution VAE decoder dominates the step
 name: paper

@@ -32,10 +32,12 @@ class BlockStack(nnx.Module):
 
     With ``remat`` each block's activations are recomputed in the backward pass, keeping only
     the ``(B, L, D)`` carry per block, inside a rolled scan (paper size: 10.3 -> 3.4 GB of
-    temporaries). Without ``remat`` the scan is unrolled (~10 % faster on CPU). ``save_dots``
-    (with ``remat``) keeps the outputs of the matmuls that have no batch dimension (the
-    projections and MLPs, not attention's per-head products) and recomputes only the rest:
-    most of the recomputed FLOPs, for ``(B, L, 7.5 D)`` floats per block of a transformer.
+    temporaries), its backward pass written out (:func:`_scan_remat_tied`). Without ``remat``
+    the scan is unrolled (~10 % faster on CPU). ``save_dots`` (with ``remat``) keeps the
+    outputs of the matmuls that have no batch dimension (the projections and MLPs, not
+    attention's per-head products) and recomputes only the rest: most of the recomputed FLOPs,
+    for ``(B, L, 7.5 D)`` floats per block of a transformer (a ``jax.checkpoint`` policy, so
+    without the written-out backward pass).
     """
 
     def __init__(self, make: Callable[[nnx.Rngs], nnx.Module], depth: int, *, rngs: nnx.Rngs,
@@ -57,35 +59,130 @@ class BlockStack(nnx.Module):
         def body(carry, layer_state):
             return nnx.merge(graphdef, layer_state)(carry, *args), None
 
-        if self.remat:
-            policy = (
-                jax.checkpoint_policies.dots_with_no_batch_dims_saveable if self.save_dots else None
-            )
+        if self.remat and not self.save_dots:
+            x = _scan_remat_tied(graphdef, state, x, args)
+        elif self.remat:
+            policy = jax.checkpoint_policies.dots_with_no_batch_dims_saveable
             x, _ = jax.lax.scan(jax.checkpoint(body, policy=policy), x, state)
         else:  # unrolled: ~10 % faster on CPU than a rolled loop, same parameters
             x, _ = jax.lax.scan(body, x, state, unroll=self.depth)
         return x
 
 
-def scan_frames(fn: Callable[[jax.Array], Any], frames: jax.Array, remat: bool) -> Any:
-    """``fn`` over ``frames (B, T, ...)`` -> outputs with a ``(B, T, ...)`` layout.
+def _scan_remat_tied(graphdef: nnx.GraphDef, state: Any, x: jax.Array, args: tuple) -> jax.Array:
+    """The stacked blocks ``state`` applied in order to ``x`` in a rolled ``lax.scan``, each
+    block recomputed in the backward pass from its saved input carry (what ``jax.checkpoint``
+    inside the scan does), with the backward pass written out so that the stacked parameter
+    gradients accumulate in a buffer that only exists once this stack's output gradient does.
+
+    Under ``jax.grad`` of a plain checkpointed scan the accumulators start from a zero
+    ``broadcast`` that XLA shares between stacks of the same shapes (the fusion encoder and
+    decoder): it was materialised when the decoder's backward pass began and held through it
+    for the encoder's (paper: 0.34 GB of zeros). Here the start value is ``0 * sum(dy)``
+    (paper step temporaries 1.76 -> 1.54 GB, after :func:`scan_frames`' change). Same values
+    and gradients as the checkpointed scan.
+    """
+
+    def layer(st, h, a):
+        return nnx.merge(graphdef, st)(h, *a)
+
+    @jax.custom_vjp
+    def run(st, h, a):
+        return jax.lax.scan(lambda c, s: (layer(s, c, a), None), h, st)[0]
+
+    def fwd(st, h, a):
+        y, inputs = jax.lax.scan(lambda c, s: (layer(s, c, a), c), h, st)
+        return y, (st, inputs, a)
+
+    def bwd(res, dy):
+        st, inputs, a = res
+        start = _zero_tie(dy)
+        acc = jax.tree.map(lambda p: jnp.zeros_like(p) + start.astype(p.dtype), st)
+        da = jax.tree.map(jnp.zeros_like, a)
+
+        def body(carry, i):
+            dh, acc, da = carry
+            s_i = jax.tree.map(lambda p: p[i], st)
+            _, vjp = jax.vjp(layer, s_i, inputs[i], a)
+            g, dh, d_a = vjp(dh)
+            acc = jax.tree.map(lambda p, q: jax.lax.dynamic_update_index_in_dim(p, q, i, 0), acc, g)
+            return (dh, acc, jax.tree.map(jnp.add, da, d_a)), None
+
+        depth = inputs.shape[0]
+        (dx, acc, da), _ = jax.lax.scan(body, (dy, acc, da), jnp.arange(depth - 1, -1, -1))
+        return acc, dx, da
+
+    run.defvjp(fwd, bwd)
+    return run(state, x, tuple(args))
+
+
+def _zero_tie(tree: Any) -> jax.Array:
+    """``0 * sum(tree)`` as a float32 scalar: adding it to an array changes no value but makes
+    the result depend on every leaf of ``tree``."""
+    return 0.0 * sum(jnp.sum(leaf.astype(jnp.float32)) for leaf in jax.tree.leaves(tree))
+
+
+def scan_frames(module: nnx.Module, fn: Callable[[nnx.Module, jax.Array], Any],
+                frames: jax.Array, remat: bool) -> Any:  # fmt: skip
+    """``fn(module, frame)`` over ``frames (B, T, ...)`` -> outputs with a ``(B, T, ...)`` layout.
 
     Without ``remat``: one call on the ``(B * T, ...)`` batch (largest convolutions). With
-    ``remat``: one checkpointed call per frame, so that the backward pass holds one frame's
-    activations at a time (paper VAE: 3.2 -> 2.7 GB of step temporaries, for one more VAE
-    forward per frame).
-    That needs a memory-minimising scheduler: XLA:CPU's default concurrency-optimised one keeps
-    the recomputed activations alive as long as stored ones would (same memory with and without
-    checkpoints), which :mod:`exumi_jax.xla_flags` switches off. Not a ``lax.scan``: on XLA:CPU
-    a convolution's weight gradient inside a loop body is ~100x slower (measured: 274 s instead
-    of 3.6 s for the paper VAE encoder on 2 frames).
+    ``remat``: one frame at a time, rematerialised, the backward pass's order fixed by data
+    dependencies. The forward pass keeps only ``frames`` and the module's state. The backward
+    pass recomputes frame ``i`` only once its output gradient and frame ``i - 1``'s parameter
+    gradients exist (one frame's activations at a time, none recomputed early), and returns
+    the gradient w.r.t. ``frames`` only once every parameter gradient of the call is computed.
+    Each tie is ``x + 0 * sum(deps)`` (one reduction): same values and gradients as without
+    ``remat``. The module's state must be all floating point (the VAE's is).
+
+    Why not ``jax.checkpoint`` per frame (this function's earlier form): XLA:CPU drops its
+    optimisation barriers before scheduling, and its memory-minimising scheduler (which
+    :mod:`exumi_jax.xla_flags` selects: the default one kept recomputed activations alive as
+    long as stored ones) then, at ``model=paper``, ran the VAE decoder's weight-gradient
+    convolutions after the fusion transformer's backward pass, keeping the recomputed
+    full-resolution activations and their gradients alive across it (the pixel residual's
+    ``D(z_current)``, whose input gradient nobody uses, had no order at all), recomputed
+    history frames side by side, and merged each history frame's recomputed first convolution
+    with the forward one, keeping all four alive for the whole step: step temporaries 2.32 ->
+    1.76 GB with this alone (``benchmarks/xla_memory.py``). Not a ``lax.scan`` over
+    frames: on XLA:CPU a convolution's weight gradient inside a loop body is ~100x slower
+    (measured: 274 s instead of 3.6 s for the paper VAE encoder on 2 frames).
     """
-    b, t = frames.shape[:2]
     if not remat:
-        out = fn(frames.reshape((b * t,) + frames.shape[2:]))
+        b, t = frames.shape[:2]
+        out = fn(module, frames.reshape((b * t,) + frames.shape[2:]))
         return jax.tree.map(lambda o: o.reshape((b, t) + o.shape[1:]), out)
-    outs = [jax.checkpoint(fn)(frames[:, i]) for i in range(t)]
-    return jax.tree.map(lambda *o: jnp.stack(o, axis=1), *outs)
+    graphdef, state = nnx.split(module)
+    t = frames.shape[1]
+
+    def one(st, x):
+        return fn(nnx.merge(graphdef, st), x)
+
+    def stack(outs):
+        return jax.tree.map(lambda *o: jnp.stack(o, axis=1), *outs)
+
+    @jax.custom_vjp
+    def call(st, z):
+        return stack([one(st, z[:, i]) for i in range(t)])
+
+    def fwd(st, z):
+        return call(st, z), (st, z)
+
+    def bwd(res, cot):
+        st, z = res
+        d_st, dz = None, []
+        for i in range(t):
+            c = jax.tree.map(lambda a, i=i: a[:, i], cot)
+            x = z[:, i] + _zero_tie((c, d_st)).astype(z.dtype)
+            _, vjp = jax.vjp(one, st, x)
+            g, dx = vjp(c)
+            d_st = g if d_st is None else jax.tree.map(jnp.add, d_st, g)
+            dz.append(dx)
+        dz = jnp.stack(dz, axis=1)
+        return d_st, dz + _zero_tie(d_st).astype(dz.dtype)
+
+    call.defvjp(fwd, bwd)
+    return call(state, frames)
 
 
 def spatial_keypoints(logits: jax.Array, grid: jax.Array) -> jax.Array:

@@ -213,12 +213,14 @@ class TPP(nnx.Module):
         )
 
     def _encode_frames(self, frames: jax.Array) -> tuple[jax.Array, jax.Array]:
-        """``(B, T, H, W, 3)`` -> ``(mean, logvar)`` each ``(B, T, h, w, C)``."""
-        return scan_frames(self.vae.encode, frames, self.cfg.vae.remat)
+        """``(B, T, H, W, 3)`` -> ``(mean, logvar)`` each ``(B, T, h, w, C)``; with
+        ``vae.remat`` one frame at a time in the backward pass (layers.scan_frames)."""
+        return scan_frames(self.vae, VAE.encode, frames, self.cfg.vae.remat)
 
     def _decode_frames(self, z: jax.Array) -> jax.Array:
-        """``(B, T, h, w, C)`` -> ``(B, T, H, W, 3)``."""
-        return scan_frames(self.vae.decode, z, self.cfg.vae.remat)
+        """``(B, T, h, w, C)`` -> ``(B, T, H, W, 3)``; with ``vae.remat`` one frame at a time
+        in the backward pass, the latents' gradient tied to the decoder's weight gradients."""
+        return scan_frames(self.vae, VAE.decode, z, self.cfg.vae.remat)
 
     @staticmethod
     def offsets(frame_indices: jax.Array) -> tuple[jax.Array, jax.Array]:
@@ -280,10 +282,13 @@ class TPP(nnx.Module):
         """Predicted future latents ``(B, T, h, w, C)`` -> frames ``(B, T, H, W, 3)``: decoded,
         or with ``pixel_residual`` the current frame ``(B, 1, H, W, 3)`` plus the decoded change
         ``D(z_future) - D(z_current)``, so that the VAE's reconstruction error cancels."""
-        decoded = self._decode_frames(z_future)
         if not (self.cfg.pixel_residual and self.residual):
-            return decoded
-        return current + decoded - self._decode_frames(z_current)
+            return self._decode_frames(z_future)
+        # one call: with remat the decoder's weight gradients of both decodes are then computed
+        # before the gradient reaches the fusion transformer (layers.scan_frames)
+        t = z_future.shape[1]
+        both = self._decode_frames(jnp.concatenate([z_future, z_current], axis=1))
+        return current + both[:, :t] - both[:, t:]
 
     # ------------------------------------------------------------------ training
     def loss(
