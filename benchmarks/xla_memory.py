@@ -14,7 +14,9 @@ reads XLA's buffer assignment and the schedule's live ranges, and prints:
   kept for the backward pass, activations recomputed under ``jax.checkpoint``, backward-pass
   buffers, and the rest (gradient accumulators and the copies XLA makes of them, the optimizer);
 - the largest buffers live at the peak, with the jax operation that made each and its range in
-  the schedule.
+  the schedule;
+- the layout at the block's top: the buffers live there by offset in the block, each with the
+  free space below it (what long-lived buffers placed under short-lived ones cost).
 
 The parameters, EMA and Adam moments are the step's arguments (donated, updated in place): they
 are not temporaries and are printed apart.
@@ -99,7 +101,7 @@ def _read_dump(dump: Path) -> tuple[list, dict, list, dict]:
     return values, ranges, schedule, op_names
 
 
-def analyse(dump: Path, top: int) -> None:
+def analyse(dump: Path, top: int, min_mb: float = 20.0) -> None:
     values, ranges, schedule, op_names = _read_dump(dump)
     # one entry per HLO value (a value may be listed once per aliasing position)
     buffers = {}
@@ -146,6 +148,19 @@ def analyse(dump: Path, top: int) -> None:
         op = op_names.get(nm, "(no jax op: a copy or constant XLA made)")
         op = op.removeprefix("jit(train_step)/")
         print(f"  {size / 1e6:7.1f} MB  {a:5d}-{b:5d}  {shape:28s} {op}")
+    # where the block's top comes from: the buffers live there by offset, with the free space
+    # below each (a big gap under long-lived buffers is what packing loses)
+    print(f"\nlayout at the block's top ({t_top}): buffers >= {min_mb:g} MB by offset")
+    end = 0
+    for nm in sorted(live_at(t_top), key=lambda nm: buffers[nm][1]):
+        size, offset, shape = buffers[nm]
+        if size >= min_mb * 1e6:
+            a, b = ranges[nm]
+            op = op_names.get(nm, "(a copy or constant XLA made)").removeprefix("jit(train_step)/")
+            gap = max(0, offset - end) / 1e6
+            print(f"  {offset / gb:6.3f} GB +{size / 1e6:6.1f} MB (free below: {gap:6.1f} MB) "
+                  f"{a:5d}-{b:5d}  {shape:26s} {op[:70]}")  # fmt: skip
+        end = max(end, offset + size)
     # the profile over the schedule, 24 bins: max live GB per bin
     bins = 24
     width = max(1, -(-n // bins))  # ceil: exactly `bins` bins
@@ -162,6 +177,8 @@ def main() -> None:
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="override the model config, e.g. fusion.remat_save_dots=true")  # fmt: skip
     ap.add_argument("--top", type=int, default=25, help="largest live buffers to list")
+    ap.add_argument("--min-mb", type=float, default=20.0,
+                    help="smallest buffer shown in the layout at the block's top")  # fmt: skip
     ap.add_argument("--dump", default=None, help="keep the XLA dump in this folder")
     args = ap.parse_args()
     dump = Path(args.dump or tempfile.mkdtemp(prefix="exumi_xla_memory_"))
@@ -183,7 +200,7 @@ def main() -> None:
         f" GB (params, EMA, Adam moments, batch; {mem.alias_size_in_bytes / 1e9:.2f} GB updated in"
         f" place), XLA temporaries {mem.temp_size_in_bytes / 1e9:.2f} GB"
     )
-    analyse(dump, args.top)
+    analyse(dump, args.top, args.min_mb)
     if args.dump is None:
         import shutil
 
