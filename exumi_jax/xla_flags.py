@@ -5,7 +5,10 @@ Measured on the 2-core reference machine at ``model=paper`` (``benchmarks/train_
 - ``xla_cpu_enable_concurrency_optimized_scheduler=false``: XLA:CPU's default scheduler orders
   operations for concurrency, which keeps rematerialised activations alive as long as stored
   ones, so ``jax.checkpoint`` saved no memory at all; the memory-minimising scheduler lets the
-  per-frame VAE checkpoints work (3.2 -> 2.7 GB of temporaries).
+  per-frame VAE checkpoints work (3.2 -> 2.7 GB of temporaries). Since the VAE's and the
+  transformer stacks' remat fix their backward pass's order by data dependencies
+  (``models/layers.py``), it matters less: 1.54 GB of temporaries with it, 1.91 GB without
+  (``benchmarks/xla_memory.py --model paper``, AMD VM, session 18).
 - ``xla_cpu_experimental_ynn_fusion_type=`` (empty: no YNNPACK fusions): YNNPACK runs a 3 x 3
   convolution's weight gradient 2.2x slower than Eigen (``benchmarks/xla_cpu_kernels.py``;
   forward and input gradient are equal), so a VAE ResBlock's forward + backward is 1.6x faster

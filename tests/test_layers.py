@@ -128,7 +128,9 @@ def test_scan_frames_remat_equals_the_batched_call_with_gradients():
 
 def test_checkpoints_hold_less_memory_under_the_project_xla_flags():
     # guards exumi_jax.xla_flags: under XLA:CPU's default scheduler these checkpoints saved
-    # nothing (ratio 0.97 with EXUMI_XLA_DEFAULTS=0); the VAE's per-frame remat relies on it
+    # nothing (ratio 0.97 with EXUMI_XLA_DEFAULTS=0). The VAE's and BlockStack's remat order
+    # their backward pass by data dependencies and need the flag less (paper step: 1.54 GB of
+    # temporaries with it, 1.91 GB under the default scheduler; session 18)
     graphdef, params = nnx.split(nnx.List([ResBlock(16, 16, rngs=nnx.Rngs(i)) for i in range(4)]))
     x = jnp.ones((2, 29, 31, 16))
 
