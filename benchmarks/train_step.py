@@ -66,23 +66,36 @@ def _build(model_cfg: dict, dtype: str):
     return cfg, build_model(cfg)
 
 
-def model_flops(model_cfg: dict, batch: dict, dtype: str) -> float:
-    """FLOPs of one loss + gradient, without rematerialisation, counted by XLA on an unrolled
-    copy of the model: XLA's cost analysis counts a loop body once, and the step runs its
-    transformer layers as a rolled ``lax.scan`` when ``remat`` is on."""
+def model_flops(model_cfg: dict, batch: dict, dtype: str, recompute: bool = False) -> float:
+    """FLOPs of one loss + gradient, counted by XLA on an unrolled copy of the model (XLA's
+    cost analysis counts a loop body once, and the step runs its transformer layers as a rolled
+    ``lax.scan`` when ``remat`` is on). ``recompute=False``: the model's FLOPs, without
+    rematerialisation (what "model FLOP/s" divides). ``recompute=True``: what the step as
+    configured executes, the rematerialised forward passes included; every ``lax.scan`` is
+    traced fully unrolled for that (the step itself is not changed)."""
     import jax
     from flax import nnx
 
     plain = {**model_cfg}
-    for part in ("vae", "fusion", "diffusion"):
-        plain[part] = {**plain.get(part, {}), "remat": False}
+    if not recompute:
+        for part in ("vae", "fusion", "diffusion"):
+            plain[part] = {**plain.get(part, {}), "remat": False}
     _, model = _build(plain, dtype)
     graphdef, params, rest = nnx.split(model, nnx.Param, ...)
 
     def grad(p, b, key):
         return jax.grad(lambda p: nnx.merge(graphdef, p, rest).loss(b, key)[0])(p)
 
-    cost = jax.jit(grad).lower(params, batch, jax.random.key(0)).compile().cost_analysis()
+    scan = jax.lax.scan
+
+    def unrolled(f, init, xs=None, length=None, reverse=False, unroll=1, **kw):
+        return scan(f, init, xs, length, reverse, unroll=True, **kw)
+
+    jax.lax.scan = unrolled if recompute else scan
+    try:
+        cost = jax.jit(grad).lower(params, batch, jax.random.key(0)).compile().cost_analysis()
+    finally:
+        jax.lax.scan = scan
     cost = cost[0] if isinstance(cost, list) else cost
     return float(cost.get("flops", float("nan"))) if cost else float("nan")
 
@@ -123,6 +136,12 @@ def breakdown(model_cfg: dict, dtype: str, batch: int = 1) -> dict:
         jax.block_until_ready(f(*args))
         return time.perf_counter() - t0
 
+    def decode(mm, z):
+        # as the loss makes the calls: the VAE's own reconstruction, then the prediction's
+        # decode, which ends the forward pass (its last frame is not recomputed)
+        n_rec = m.vae_recon_frames or 4
+        return mm._decode_frames(z[:, :n_rec]), mm._decode_frames(z[:, n_rec:], True)
+
     def grad_of(part, fn):
         graphdef, params = nnx.split(part)
 
@@ -135,7 +154,7 @@ def breakdown(model_cfg: dict, dtype: str, batch: int = 1) -> dict:
     return {
         "vae_encode_history": timed(grad_of(model, lambda mm, x: mm._encode_frames(x)), frames),
         "vae_encode_future_fwd": timed(model._encode_frames, frames),
-        "vae_decode": timed(grad_of(model, lambda mm, z: mm._decode_frames(z)), z),
+        "vae_decode": timed(grad_of(model, decode), z),
         "fusion_encoder": timed(
             grad_of(model.fusion, lambda f, h: f.encode(h, offs, acts, rgb)), hist
         ),
@@ -246,6 +265,7 @@ def child(
     peak_rss_gb = max(peak_rss_gb, rss["compile_peak"])
     del state, compiled
     flops = model_flops(model_cfg, b, dtype)
+    executed = model_flops(model_cfg, b, dtype, recompute=True)
     med = statistics.median(times[1:] if len(times) > 1 else times)
     return {
         "model": model_name,
@@ -264,6 +284,7 @@ def child(
         "xla_temp_gb": temp_gb,
         "step_gflop": flops / 1e9,
         "achieved_gflops": flops / med / 1e9,
+        "executed_gflop": executed / 1e9,
         "matmul_ceiling_gflops": ceiling / 1e9,
         "device": str(jax.devices()[0].platform),
         "xla_flags": os.environ.get("XLA_FLAGS", ""),
@@ -355,6 +376,12 @@ def main() -> None:
             f"{r['achieved_gflops']:.1f} GFLOP/s = {r['achieved_gflops'] / r['matmul_ceiling_gflops']:.0%} "
             f"of the {r['matmul_ceiling_gflops']:.1f} GFLOP/s matmul ceiling (compile {r['compile_s']:.0f} s)"
             + (f"; model overrides: {' '.join(r['sets'])}" if r["sets"] else "")
+        )
+        ex = r["executed_gflop"]
+        print(
+            f"  executed, recomputation included: {ex:.1f} GFLOP/step "
+            f"({ex / r['step_gflop'] - 1:+.0%}), {ex / r['median_step_s']:.1f} GFLOP/s = "
+            f"{ex / r['median_step_s'] / r['matmul_ceiling_gflops']:.0%} of the ceiling"
         )
         st = r["rss_stages_gb"]
         print(

@@ -61,6 +61,32 @@ def test_block_stack_is_the_blocks_in_order_and_remat_changes_nothing():
     )  # fmt: skip
 
 
+def test_block_stack_tail_is_the_last_tokens_of_the_full_output_with_gradients():
+    """``tail``: the last block computes only the last tokens' outputs; the same values and
+    gradients as slicing the full output, plain, remat and remat with saved dots, for a stack
+    whose only block is the tail one and for an empty stack."""
+    x = jax.random.normal(jax.random.key(6), (2, 11, 12))
+    w = jax.random.normal(jax.random.key(7), (2, 5, 12))
+
+    def loss(m, x, tail):
+        y = m(x, tail=tail) if tail else m(x)[:, -5:]
+        return jnp.sum(w * jnp.sin(y)), y
+
+    for depth in (3, 1):
+        stack = BlockStack(lambda r: TransformerBlock(12, 3, rngs=r), depth, rngs=nnx.Rngs(2))
+        (_, want), g_want = nnx.value_and_grad(loss, argnums=(0, 1), has_aux=True)(stack, x, 0)
+        for remat, save_dots in ((False, False), (True, False), (True, True)):
+            stack.remat, stack.save_dots = remat, save_dots
+            (_, got), g = nnx.value_and_grad(loss, argnums=(0, 1), has_aux=True)(stack, x, 5)
+            assert got.shape == (2, 5, 12)
+            np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
+            for a, b in zip(jax.tree.leaves(g_want), jax.tree.leaves(g), strict=True):
+                np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
+            stack.remat, stack.save_dots = False, False
+    empty = BlockStack(lambda r: TransformerBlock(12, 3, rngs=r), 0, rngs=nnx.Rngs(2))
+    np.testing.assert_array_equal(empty(x, tail=5), x[:, -5:])
+
+
 def test_block_stack_with_a_condition_and_zero_depth():
     x = jax.random.normal(jax.random.key(1), (2, 5, 8))
     c = jax.random.normal(jax.random.key(2), (2, 1, 8))
@@ -110,20 +136,24 @@ def test_scan_frames_remat_equals_the_batched_call_with_gradients():
     def fn(m, x):
         return m(x), jnp.mean(x, axis=(1, 2))
 
-    def loss(p, f, remat):
-        out = scan_frames(nnx.merge(graphdef, p), fn, f, remat)
-        return jnp.sum(weights * jnp.tanh(out[0])) + jnp.sum(out[1] ** 2), out
+    def run(remat, save_last=False):
+        def loss(p, f):
+            out = scan_frames(nnx.merge(graphdef, p), fn, f, remat, save_last)
+            return jnp.sum(weights * jnp.tanh(out[0])) + jnp.sum(out[1] ** 2), out
 
-    (la, a), ga = jax.value_and_grad(loss, argnums=(0, 1), has_aux=True)(params, frames, False)
-    (lb, b), gb = jax.value_and_grad(loss, argnums=(0, 1), has_aux=True)(params, frames, True)
-    assert b[0].shape == (2, 3, 9, 7, 5) and b[1].shape == (2, 3, 3)
-    for u, v in zip(a, b, strict=True):
-        np.testing.assert_allclose(u, v, rtol=1e-5, atol=1e-6)
-    np.testing.assert_allclose(la, lb, rtol=1e-5)
-    np.testing.assert_allclose(b[0][1, 2], block(frames[1, 2][None])[0], rtol=1e-5, atol=1e-6)
-    for u, v in zip(jax.tree.leaves(ga), jax.tree.leaves(gb), strict=True):
-        assert np.abs(v).max() > 0
-        np.testing.assert_allclose(u, v, rtol=1e-4, atol=1e-5)
+        return jax.value_and_grad(loss, argnums=(0, 1), has_aux=True)(params, frames)
+
+    (la, a), ga = run(False)
+    for save_last in (False, True):  # True: the last frame kept, not recomputed
+        (lb, b), gb = run(True, save_last)
+        assert b[0].shape == (2, 3, 9, 7, 5) and b[1].shape == (2, 3, 3)
+        for u, v in zip(a, b, strict=True):
+            np.testing.assert_allclose(u, v, rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(la, lb, rtol=1e-5)
+        np.testing.assert_allclose(b[0][1, 2], block(frames[1, 2][None])[0], rtol=1e-5, atol=1e-6)
+        for u, v in zip(jax.tree.leaves(ga), jax.tree.leaves(gb), strict=True):
+            assert np.abs(v).max() > 0
+            np.testing.assert_allclose(u, v, rtol=1e-4, atol=1e-5)
 
 
 def test_checkpoints_hold_less_memory_under_the_project_xla_flags():

@@ -177,7 +177,9 @@ class FusionTransformer(nnx.Module):
             q = q + current[:, None] + actions
         q = q.reshape(b, tf * self.n, -1) + self.type_emb[...][3]
         x = jnp.concatenate([enc, q], axis=1)
-        return self.out_norm(self.decoder(x)[:, enc.shape[1] :])
+        # only the queries' outputs are used: the last layer computes no others (the encoder
+        # tokens' queries, attention outputs and MLP there: 1.3 % of the paper step's FLOPs)
+        return self.out_norm(self.decoder(x, tail=q.shape[1]))
 
     def pooled(self, enc: jax.Array, history_tokens: int) -> jax.Array:
         """Mean of the encoder outputs over the history tokens: ``(B, D)``."""

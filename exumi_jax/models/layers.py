@@ -51,29 +51,42 @@ class BlockStack(nnx.Module):
             layers = nnx.merge(graphdef, jax.tree.map(lambda *xs: jnp.stack(xs), *states))
         self.layers = nnx.data(layers)
 
-    def __call__(self, x: jax.Array, *args: jax.Array) -> jax.Array:
+    def __call__(self, x: jax.Array, *args: jax.Array, tail: int | None = None) -> jax.Array:
+        """``x (B, L, D)`` -> ``(B, L, D)``; with ``tail``, only the last ``tail`` tokens
+        ``(B, tail, D)``: the last block computes only their outputs (its ``__call__`` takes
+        ``tail``, as :class:`TransformerBlock`'s does), for a decoder whose other outputs are
+        discarded."""
         if self.layers is None:
-            return x
+            return x if tail is None else x[:, -tail:]
         graphdef, state = nnx.split(self.layers)
 
         def body(carry, layer_state):
             return nnx.merge(graphdef, layer_state)(carry, *args), None
 
+        def last(layer_state, h):
+            return nnx.merge(graphdef, layer_state)(h, *args, tail=tail)
+
         if self.remat and not self.save_dots:
-            x = _scan_remat_tied(graphdef, state, x, args)
-        elif self.remat:
-            policy = jax.checkpoint_policies.dots_with_no_batch_dims_saveable
-            x, _ = jax.lax.scan(jax.checkpoint(body, policy=policy), x, state)
-        else:  # unrolled: ~10 % faster on CPU than a rolled loop, same parameters
-            x, _ = jax.lax.scan(body, x, state, unroll=self.depth)
-        return x
+            return _scan_remat_tied(graphdef, state, x, args, tail)
+        policy = jax.checkpoint_policies.dots_with_no_batch_dims_saveable
+        if self.remat:
+            body, last = jax.checkpoint(body, policy=policy), jax.checkpoint(last, policy=policy)
+        full = self.depth if tail is None else self.depth - 1
+        # unrolled without remat: ~10 % faster on CPU than a rolled loop, same parameters
+        unroll = 1 if self.remat else max(full, 1)
+        head = state if tail is None else jax.tree.map(lambda p: p[:-1], state)
+        x, _ = jax.lax.scan(body, x, head, unroll=unroll)
+        return x if tail is None else last(jax.tree.map(lambda p: p[-1], state), x)
 
 
-def _scan_remat_tied(graphdef: nnx.GraphDef, state: Any, x: jax.Array, args: tuple) -> jax.Array:
+def _scan_remat_tied(graphdef: nnx.GraphDef, state: Any, x: jax.Array, args: tuple,
+                     tail: int | None = None) -> jax.Array:  # fmt: skip
     """The stacked blocks ``state`` applied in order to ``x`` in a rolled ``lax.scan``, each
     block recomputed in the backward pass from its saved input carry (what ``jax.checkpoint``
     inside the scan does), with the backward pass written out so that the stacked parameter
     gradients accumulate in a buffer that only exists once this stack's output gradient does.
+    With ``tail`` the last block runs after the loop and returns only the last ``tail`` tokens
+    (see :meth:`BlockStack.__call__`).
 
     Under ``jax.grad`` of a plain checkpointed scan the accumulators start from a zero
     ``broadcast`` that XLA shares between stacks of the same shapes (the fusion encoder and
@@ -82,34 +95,52 @@ def _scan_remat_tied(graphdef: nnx.GraphDef, state: Any, x: jax.Array, args: tup
     (paper step temporaries 1.76 -> 1.54 GB, after :func:`scan_frames`' change). Same values
     and gradients as the checkpointed scan.
     """
+    depth = jax.tree.leaves(state)[0].shape[0]
+    full = depth if tail is None else depth - 1  # blocks inside the loop
 
-    def layer(st, h, a):
-        return nnx.merge(graphdef, st)(h, *a)
+    def layer(st, h, a, tail=None):
+        block = nnx.merge(graphdef, st)
+        return block(h, *a) if tail is None else block(h, *a, tail=tail)
+
+    def at(st, i):  # block i's parameters (a dynamic slice of the stacked ones)
+        return jax.tree.map(lambda p: p[i], st)
+
+    def forward(st, h, a):
+        """``(output, input carries (full, B, L, D), the tail block's input or None)``."""
+        h, inputs = jax.lax.scan(lambda c, i: (layer(at(st, i), c, a), c), h, jnp.arange(full))
+        if tail is None:
+            return h, inputs, None
+        return layer(at(st, depth - 1), h, a, tail), inputs, h
 
     @jax.custom_vjp
     def run(st, h, a):
-        return jax.lax.scan(lambda c, s: (layer(s, c, a), None), h, st)[0]
+        return forward(st, h, a)[0]
 
     def fwd(st, h, a):
-        y, inputs = jax.lax.scan(lambda c, s: (layer(s, c, a), c), h, st)
-        return y, (st, inputs, a)
+        y, inputs, tail_in = forward(st, h, a)
+        return y, (st, inputs, tail_in, a)
 
     def bwd(res, dy):
-        st, inputs, a = res
+        st, inputs, tail_in, a = res
         start = _zero_tie(dy)
         acc = jax.tree.map(lambda p: jnp.zeros_like(p) + start.astype(p.dtype), st)
         da = jax.tree.map(jnp.zeros_like, a)
 
-        def body(carry, i):
+        def back(carry, i, h, tail=None):
             dh, acc, da = carry
-            s_i = jax.tree.map(lambda p: p[i], st)
-            _, vjp = jax.vjp(layer, s_i, inputs[i], a)
+            _, vjp = jax.vjp(lambda s, h, a: layer(s, h, a, tail), at(st, i), h, a)
             g, dh, d_a = vjp(dh)
             acc = jax.tree.map(lambda p, q: jax.lax.dynamic_update_index_in_dim(p, q, i, 0), acc, g)
-            return (dh, acc, jax.tree.map(jnp.add, da, d_a)), None
+            return dh, acc, jax.tree.map(jnp.add, da, d_a)
 
-        depth = inputs.shape[0]
-        (dx, acc, da), _ = jax.lax.scan(body, (dy, acc, da), jnp.arange(depth - 1, -1, -1))
+        carry = (dy, acc, da)
+        if tail is not None:
+            carry = back(carry, depth - 1, tail_in, tail)
+        if full:
+            carry, _ = jax.lax.scan(
+                lambda c, i: (back(c, i, inputs[i]), None), carry, jnp.arange(full - 1, -1, -1)
+            )
+        dx, acc, da = carry
         return acc, dx, da
 
     run.defvjp(fwd, bwd)
@@ -123,7 +154,7 @@ def _zero_tie(tree: Any) -> jax.Array:
 
 
 def scan_frames(module: nnx.Module, fn: Callable[[nnx.Module, jax.Array], Any],
-                frames: jax.Array, remat: bool) -> Any:  # fmt: skip
+                frames: jax.Array, remat: bool, save_last: bool = False) -> Any:  # fmt: skip
     """``fn(module, frame)`` over ``frames (B, T, ...)`` -> outputs with a ``(B, T, ...)`` layout.
 
     Without ``remat``: one call on the ``(B * T, ...)`` batch (largest convolutions). With
@@ -134,6 +165,12 @@ def scan_frames(module: nnx.Module, fn: Callable[[nnx.Module, jax.Array], Any],
     the gradient w.r.t. ``frames`` only once every parameter gradient of the call is computed.
     Each tie is ``x + 0 * sum(deps)`` (one reduction): same values and gradients as without
     ``remat``. The module's state must be all floating point (the VAE's is).
+
+    ``save_last`` (with ``remat``): the last frame's activations are kept from the forward
+    pass, and its backward pass runs first, without recomputing it. For the call that ends the
+    forward pass (the prediction's decode), whose backward pass starts right after: the kept
+    activations then live about as long as recomputed ones would, and one frame's forward pass
+    is saved (paper decoder: ~74 GFLOP a step).
 
     Why not ``jax.checkpoint`` per frame (this function's earlier form): XLA:CPU drops its
     optimisation barriers before scheduling, and its memory-minimising scheduler (which
@@ -166,18 +203,27 @@ def scan_frames(module: nnx.Module, fn: Callable[[nnx.Module, jax.Array], Any],
         return stack([one(st, z[:, i]) for i in range(t)])
 
     def fwd(st, z):
-        return call(st, z), (st, z)
+        if not save_last:
+            return call(st, z), (st, z, None)
+        outs = [one(st, z[:, i]) for i in range(t - 1)]
+        out, last = jax.vjp(one, st, z[:, t - 1])  # the last frame's activations, kept
+        return stack([*outs, out]), (st, z, last)
 
     def bwd(res, cot):
-        st, z = res
-        d_st, dz = None, []
-        for i in range(t):
-            c = jax.tree.map(lambda a, i=i: a[:, i], cot)
+        st, z, last = res
+        d_st, dz = None, [None] * t
+
+        def frame_cot(i):
+            return jax.tree.map(lambda a: a[:, i], cot)
+
+        if last is not None:  # first, from the kept activations
+            d_st, dz[t - 1] = last(frame_cot(t - 1))
+        for i in range(t if last is None else t - 1):
+            c = frame_cot(i)
             x = z[:, i] + _zero_tie((c, d_st)).astype(z.dtype)
             _, vjp = jax.vjp(one, st, x)
-            g, dx = vjp(c)
+            g, dz[i] = vjp(c)
             d_st = g if d_st is None else jax.tree.map(jnp.add, d_st, g)
-            dz.append(dx)
         dz = jnp.stack(dz, axis=1)
         return d_st, dz + _zero_tie(d_st).astype(dz.dtype)
 
@@ -280,9 +326,15 @@ class TransformerBlock(nnx.Module):
         self.norm2 = nnx.LayerNorm(width, rngs=rngs, dtype=dtype)
         self.mlp = Mlp(width, int(width * mlp_ratio), width, rngs=rngs, dtype=dtype)
 
-    def __call__(self, x: jax.Array) -> jax.Array:
+    def __call__(self, x: jax.Array, tail: int | None = None) -> jax.Array:
+        """``(B, L, D)`` -> ``(B, L, D)``; with ``tail``, the outputs of the last ``tail``
+        tokens only, ``(B, tail, D)``: they attend to all ``L`` tokens as before, but the other
+        tokens' queries, attention outputs and MLP are not computed (the same values)."""
         h = self.norm1(x)
-        x = x + self.attn(h, h, h)
+        if tail is None:
+            x = x + self.attn(h, h, h)
+        else:
+            x = x[:, -tail:] + self.attn(h[:, -tail:], h, h)
         return x + self.mlp(self.norm2(x))
 
 

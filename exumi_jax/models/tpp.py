@@ -217,10 +217,12 @@ class TPP(nnx.Module):
         ``vae.remat`` one frame at a time in the backward pass (layers.scan_frames)."""
         return scan_frames(self.vae, VAE.encode, frames, self.cfg.vae.remat)
 
-    def _decode_frames(self, z: jax.Array) -> jax.Array:
+    def _decode_frames(self, z: jax.Array, last_call: bool = False) -> jax.Array:
         """``(B, T, h, w, C)`` -> ``(B, T, H, W, 3)``; with ``vae.remat`` one frame at a time
-        in the backward pass, the latents' gradient tied to the decoder's weight gradients."""
-        return scan_frames(self.vae, VAE.decode, z, self.cfg.vae.remat)
+        in the backward pass, the latents' gradient tied to the decoder's weight gradients.
+        ``last_call``: the call that ends the loss's forward pass, whose last frame is then
+        not recomputed (``scan_frames``' ``save_last``)."""
+        return scan_frames(self.vae, VAE.decode, z, self.cfg.vae.remat, save_last=last_call)
 
     @staticmethod
     def offsets(frame_indices: jax.Array) -> tuple[jax.Array, jax.Array]:
@@ -283,11 +285,11 @@ class TPP(nnx.Module):
         or with ``pixel_residual`` the current frame ``(B, 1, H, W, 3)`` plus the decoded change
         ``D(z_future) - D(z_current)``, so that the VAE's reconstruction error cancels."""
         if not (self.cfg.pixel_residual and self.residual):
-            return self._decode_frames(z_future)
+            return self._decode_frames(z_future, last_call=True)
         # one call: with remat the decoder's weight gradients of both decodes are then computed
         # before the gradient reaches the fusion transformer (layers.scan_frames)
         t = z_future.shape[1]
-        both = self._decode_frames(jnp.concatenate([z_future, z_current], axis=1))
+        both = self._decode_frames(jnp.concatenate([z_future, z_current], axis=1), True)
         return current + both[:, :t] - both[:, t:]
 
     # ------------------------------------------------------------------ training
