@@ -91,7 +91,8 @@ def model_flops(model_cfg: dict, batch: dict, dtype: str, recompute: bool = Fals
     def unrolled(f, init, xs=None, length=None, reverse=False, unroll=1, **kw):
         return scan(f, init, xs, length, reverse, unroll=True, **kw)
 
-    jax.lax.scan = unrolled if recompute else scan
+    if recompute:
+        jax.lax.scan = unrolled
     try:
         cost = jax.jit(grad).lower(params, batch, jax.random.key(0)).compile().cost_analysis()
     finally:

@@ -289,7 +289,7 @@ class TPP(nnx.Module):
         # one call: with remat the decoder's weight gradients of both decodes are then computed
         # before the gradient reaches the fusion transformer (layers.scan_frames)
         t = z_future.shape[1]
-        both = self._decode_frames(jnp.concatenate([z_future, z_current], axis=1), True)
+        both = self._decode_frames(jnp.concatenate([z_future, z_current], axis=1), last_call=True)
         return current + both[:, :t] - both[:, t:]
 
     # ------------------------------------------------------------------ training

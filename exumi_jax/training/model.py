@@ -29,7 +29,7 @@ from exumi_jax.data.stats import ActionNormalizer
 from exumi_jax.models.byol import BYOL
 from exumi_jax.models.tpp import TPP
 from exumi_jax.training.config import PretrainConfig, tpp_config
-from exumi_jax.training.state import init_state, make_optimizer
+from exumi_jax.training.state import make_optimizer, state_shapes
 from exumi_jax.training.step import ModelBinder
 
 __all__ = [
@@ -126,8 +126,10 @@ def restore_ema(
         meta = manager.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
         model, optim = build(meta)
         _, template, _ = nnx.split(model, nnx.Param, ...)
-        tx = make_optimizer(optim, nnx.to_pure_dict(template), frozen(model))
-        abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, init_state(model, tx, 0)[2])
+        params = nnx.to_pure_dict(template)
+        tx = make_optimizer(optim, params, frozen(model))
+        # the restore target's shapes, on this host's default device, without allocating them
+        abstract = state_shapes(params, tx, jax.sharding.SingleDeviceSharding(jax.devices()[0]))
         state = manager.restore(
             step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract))
         )["state"]
