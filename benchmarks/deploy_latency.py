@@ -3,7 +3,7 @@
 Exports the default :class:`~exumi_jax.models.policy.PolicyConfig` (64 px RGB, ViT width 64
 depth 2, denoiser width 128 depth 3, 16 x 10 actions, 8 DDIM steps) with touch off, learned
 directly, and a frozen TPP encoder of ``--model`` (random weights: latency does not depend on
-them), and that TPP encoder alone, through :func:`exumi_jax.training.export.write_artifact`;
+them), and that TPP encoder alone, through :func:`exumi_jax.export.write_artifact`;
 then loads each with :func:`exumi_jax.deploy.load` and times
 
 - ``policy(obs)`` on a step that re-plans (history -> inputs, DDIM chunk, un-normalize,
@@ -31,13 +31,13 @@ import yaml
 from exumi_jax import deploy
 from exumi_jax.cli import CONFIG_DIR, to_dataclass
 from exumi_jax.data.stats import ActionNormalizer
+from exumi_jax.export import write_artifact
 from exumi_jax.models.policy import PolicyConfig
+from exumi_jax.policy.runner import PolicyController
+from exumi_jax.policy.trainer import LoadedPolicy, build_policy
+from exumi_jax.pretraining.config import PretrainConfig
+from exumi_jax.pretraining.model import build_model
 from exumi_jax.sim.tasks import TaskConfig, make_task
-from exumi_jax.training.config import PretrainConfig
-from exumi_jax.training.export import write_artifact
-from exumi_jax.training.model import build_model
-from exumi_jax.training.policy_runner import PolicyController
-from exumi_jax.training.policy_train import LoadedPolicy, build_policy
 
 
 def stats(times: list[float]) -> str:

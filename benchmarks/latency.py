@@ -14,8 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
-from exumi_jax.data.latency import calibrate_latency, estimate_latency, track_marker
-from exumi_jax.sim.synthetic_sweep import SweepConfig, render_sweep
+from exumi_jax.data.raw.latency import calibrate_latency, estimate_latency, track_marker
+from exumi_jax.sim.synthetic_sweep import ArucoSweepConfig, render_sweep
 
 
 def main() -> None:
@@ -29,7 +29,7 @@ def main() -> None:
         errs, t_track, t_fit = [], [], []
         for seed in range(args.seeds):
             lat = float(np.random.default_rng(seed).uniform(-0.3, 0.3))
-            cfg = SweepConfig(seconds=args.seconds, fps=fps, latency=lat, seed=seed)
+            cfg = ArucoSweepConfig(seconds=args.seconds, fps=fps, latency=lat, seed=seed)
             truth = render_sweep(tmp / "s.mp4", cfg)
             t0 = time.perf_counter()
             track = track_marker(tmp / "s.mp4", progress=False)

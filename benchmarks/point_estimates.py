@@ -18,10 +18,10 @@ import numpy as np
 from flax import nnx
 
 from exumi_jax.data.pipeline import ChunkSource
+from exumi_jax.engine.step import ModelBinder, make_predict
+from exumi_jax.pretraining import load_run
+from exumi_jax.pretraining.evaluation import persistence
 from exumi_jax.sim.default_dataset import resolve_dataset
-from exumi_jax.training import load_run
-from exumi_jax.training.evaluation import persistence
-from exumi_jax.training.step import ModelBinder, make_predict
 
 
 def main(run_dir: str, samples: int = 8, sample_steps: int = 4) -> dict[str, float]:

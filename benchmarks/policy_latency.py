@@ -1,4 +1,4 @@
-"""Policy latency (observation -> action chunk) and simulator speed on this CPU (issue #15).
+"""Policy latency (observation -> action chunk) and simulator speed on this CPU.
 
 Times the whole controller step that runs at each re-plan (build the observation from the last
 frames, DDIM-sample a chunk, un-normalize, turn it into absolute targets) for the default
@@ -23,12 +23,12 @@ from flax import nnx
 from exumi_jax.cli import CONFIG_DIR, to_dataclass
 from exumi_jax.data.stats import ActionNormalizer
 from exumi_jax.models.policy import PolicyConfig
+from exumi_jax.policy.runner import PolicyController
+from exumi_jax.policy.trainer import LoadedPolicy, build_policy
+from exumi_jax.pretraining.config import PretrainConfig
+from exumi_jax.pretraining.model import build_model
 from exumi_jax.sim.tasks import TASKS, TaskConfig, make_expert, make_task
 from exumi_jax.sim.tasks.rollout import rollout
-from exumi_jax.training.config import PretrainConfig
-from exumi_jax.training.model import build_model
-from exumi_jax.training.policy_runner import PolicyController
-from exumi_jax.training.policy_train import LoadedPolicy, build_policy
 
 
 def stats(times: list[float]) -> str:

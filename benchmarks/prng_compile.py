@@ -21,7 +21,7 @@ from flax import nnx
 from exumi_jax.cli import CONFIG_DIR, to_dataclass
 from exumi_jax.models import prng
 from exumi_jax.models.tpp import TPP
-from exumi_jax.training.config import PretrainConfig, tpp_config
+from exumi_jax.pretraining.config import PretrainConfig, tpp_config
 
 SHAPES = [(3, 3, 8, 16), (3, 3, 16, 16), (16, 4, 8, 8, 3), (72, 16)]
 

@@ -19,7 +19,7 @@ from pathlib import Path
 
 CHILD = """
 import json, resource, sys, time
-from exumi_jax.data.session import ProcessConfig, process_session
+from exumi_jax.data.raw.session import ProcessConfig, process_session
 t = time.perf_counter()
 rep = process_session(sys.argv[1], sys.argv[2], ProcessConfig(progress=False))
 dt = time.perf_counter() - t

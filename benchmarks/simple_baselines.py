@@ -1,4 +1,4 @@
-"""What simple learners reach on the default play data's fixed validation set (issue #13).
+"""What simple learners reach on the default play data's fixed validation set.
 
 Persistence is the do-nothing baseline; these say how much of the future a model *could*
 predict from the same inputs: ridge regressions of the change from the current frame (on 8 x 8

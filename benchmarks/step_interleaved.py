@@ -4,7 +4,7 @@
         --variant "fusion.remat_save_dots=true" --rounds 4
 
 Separate runs of ``train_step.py`` on a shared VM differ by 10-20 % from the machine's drift
-alone (session 19: the same code at 39.4 and 42.5 s), which hides a change of a few per cent.
+alone, which hides a change of a few per cent.
 Here each variant (model-config overrides, ``KEY=VALUE`` separated by spaces; ``""`` = as
 configured) is compiled in the same process, and the variants then take turns on one training
 state, in alternating order per round (A B C, C B A, ...), so that a drift hits them alike.
@@ -43,7 +43,7 @@ def main() -> None:
     import jax
     import train_step as ts
 
-    from exumi_jax.training.memory import release_host_memory, rss_gb
+    from exumi_jax.engine.memory import release_host_memory, rss_gb
 
     mu = args.mu_dtype or ts.trainer_mu_dtype(args.model)
     compiled, make_state, batch, shapes0 = {}, None, None, None

@@ -1,7 +1,7 @@
 """Does TPP learn? On data whose future is a deterministic function of the history and the
 actions (a disc that the actions press into the pad, ``exumi_jax.sim.disc``), train a tiny model
-for ``--steps`` steps and print its point-prediction MSE beside persistence and shuffled actions
-(issue #13). The test suite runs the same check, shorter (``tests/test_disc_check.py``).
+for ``--steps`` steps and print its point-prediction MSE beside persistence and shuffled actions.
+The test suite runs the same check, shorter (``tests/test_disc_check.py``).
 
     python benchmarks/tpp_disc.py --steps 300 --recon-weight 1000
 """
@@ -9,8 +9,8 @@ for ``--steps`` steps and print its point-prediction MSE beside persistence and 
 import argparse
 import time
 
+from exumi_jax.pretraining.quick_fit import fit_and_evaluate, small_frame_config
 from exumi_jax.sim.disc import DISC_ACTIONS, DISC_RESOLUTION, disc_batch
-from exumi_jax.training.quick_fit import fit_and_evaluate, small_frame_config
 
 
 def main(steps: int, recon_weight: float, seed: int, point_steps: int | None = None) -> dict:

@@ -49,7 +49,7 @@ def trainer_mu_dtype(model_name: str) -> str:
     ``configs/trainer/NAME.yaml`` (``trainer=paper``), else the schema's default."""
     import yaml
 
-    from exumi_jax.training.config import TrainerConfig
+    from exumi_jax.engine.config import TrainerConfig
 
     path = ROOT / "configs" / "trainer" / f"{model_name}.yaml"
     preset = yaml.safe_load(path.read_text()) if path.exists() else None
@@ -59,8 +59,8 @@ def trainer_mu_dtype(model_name: str) -> str:
 def _build(model_cfg: dict, dtype: str):
     """``(PretrainConfig, TPP)`` for a model config dict."""
     from exumi_jax.cli import to_dataclass
-    from exumi_jax.training.config import PretrainConfig
-    from exumi_jax.training.model import build_model
+    from exumi_jax.pretraining.config import PretrainConfig
+    from exumi_jax.pretraining.model import build_model
 
     cfg = to_dataclass({"model": model_cfg, "trainer": {"compute_dtype": dtype}}, PretrainConfig)
     return cfg, build_model(cfg)
@@ -174,9 +174,9 @@ def setup(model_name: str, batch: int, dtype: str, mu_dtype: str, sets: list[str
     import numpy as np
 
     import exumi_jax  # noqa: F401  (its XLA:CPU flags, before the first computation)
-    from exumi_jax.training.memory import release_host_memory, rss_gb
-    from exumi_jax.training.state import OptimConfig, make_optimizer, new_state, state_shapes
-    from exumi_jax.training.step import ModelBinder, make_train_step
+    from exumi_jax.engine.memory import release_host_memory, rss_gb
+    from exumi_jax.engine.state import OptimConfig, make_optimizer, new_state, state_shapes
+    from exumi_jax.engine.step import ModelBinder, make_train_step
 
     cfg, model = _build(_model_cfg(model_name, sets), dtype)
     r, rr, a = cfg.model.resolution, cfg.model.rgb_resolution, cfg.pipeline.num_actions
@@ -226,7 +226,7 @@ def child(
     import jax
     import jax.numpy as jnp
 
-    from exumi_jax.training.memory import release_host_memory, rss_gb
+    from exumi_jax.engine.memory import release_host_memory, rss_gb
 
     model_cfg = _model_cfg(model_name, sets)
     step, shapes, make_state, b, n_params, rss_init = setup(

@@ -10,9 +10,8 @@ reads XLA's buffer assignment and the schedule's live ranges, and prints:
   bytes live at any one instruction: their difference is lost to packing the buffers into that
   block. Each element of a tuple counts on its own (a loop's carry: the fusion stacks' gradient
   accumulators), and a slice of the block that aliased values share (a loop's carry, its body's
-  parameter and result) counts once; before session 19 this script counted one element per
-  tuple and missed ``(phi)`` values, and so reported a live peak of 1.16 GB and ~0.4 GB lost to
-  packing where 1.53 of the 1.54 GB are live at once;
+  parameter and result) counts once, and ``(phi)`` values count (without either, the live peak
+  reads far too low and packing looks lossy);
 - the bytes live at that peak and at the instruction where the block's top is first reached,
   per part of the model (the ``jax.named_scope`` of ``TPP.loss``) and per kind: forward values
   kept for the backward pass, activations recomputed under ``jax.checkpoint``, backward-pass

@@ -2,12 +2,5 @@
 # Schema: experiments/calibrate_latency.py::CalibrateLatencyConfig (unknown keys are errors).
 defaults:
   - calibrate_latency_schema
-  - override hydra/job_logging: stdout
+  - common/entry_point
   - _self_
-
-hydra:
-  run:
-    dir: .
-  output_subdir: null
-  job:
-    chdir: false

@@ -2,12 +2,5 @@
 # Schema: experiments/check_dataset.py::CheckDatasetConfig (unknown keys are errors).
 defaults:
   - check_dataset_schema
-  - override hydra/job_logging: stdout
+  - common/entry_point
   - _self_
-
-hydra:
-  run:
-    dir: .
-  output_subdir: null
-  job:
-    chdir: false

@@ -3,12 +3,5 @@
 # exumi_jax/sim/tasks/base.py::TaskConfig (tactile_resolution, rgb_resolution, control_hz, ...).
 defaults:
   - collect_demos_schema
-  - override hydra/job_logging: stdout
+  - common/entry_point
   - _self_
-
-hydra:
-  run:
-    dir: .
-  output_subdir: null
-  job:
-    chdir: false

@@ -2,12 +2,5 @@
 # Schema: experiments/export.py::ExportConfig (unknown keys are errors).
 defaults:
   - export_schema
-  - override hydra/job_logging: stdout
+  - common/entry_point
   - _self_
-
-hydra:
-  run:
-    dir: .
-  output_subdir: null
-  job:
-    chdir: false

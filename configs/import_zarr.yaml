@@ -2,12 +2,5 @@
 # Schema: experiments/import_zarr.py::ImportZarrConfig (unknown keys are errors).
 defaults:
   - import_zarr_schema
-  - override hydra/job_logging: stdout
+  - common/entry_point
   - _self_
-
-hydra:
-  run:
-    dir: .
-  output_subdir: null
-  job:
-    chdir: false

@@ -2,7 +2,7 @@
 # Schema: experiments/make_synthetic.py::MakeSyntheticConfig (unknown keys are errors).
 defaults:
   - make_synthetic_schema
-  - override hydra/job_logging: stdout
+  - common/entry_point
   - _self_
 
 out: data/synthetic_${mode}.zarr
@@ -15,10 +15,3 @@ fps: 30.0
 episode_seconds: 8.0
 overwrite: false
 progress: true
-
-hydra:
-  run:
-    dir: .
-  output_subdir: null
-  job:
-    chdir: false

@@ -1,12 +1,12 @@
 # python -m experiments.pretrain [method=tpp|byol] [model=tiny|small|paper] [+ablation=no_action]
 #   [key=value ...]
-# Schema: exumi_jax/training/config.py::PretrainConfig (unknown keys are errors).
+# Schema: exumi_jax/pretraining/config.py::PretrainConfig (unknown keys are errors).
 defaults:
   - pretrain_schema
   - data: synthetic
   - model: tiny
   - trainer: default
-  - override hydra/job_logging: stdout
+  - common/entry_point
   - _self_
 
 method: tpp
@@ -28,10 +28,3 @@ run_dir: runs/pretrain_${method}_${model.name}_${ablation.name}
 # val_every is held out (split_seed picks which), and val_chunks active chunks, shared out
 # evenly over the held-out episodes and evenly spaced in each, are evaluated (0 = every
 # non-overlapping one). Default data: 6 of 48 episodes, 256 chunks.
-
-hydra:
-  run:
-    dir: .
-  output_subdir: null
-  job:
-    chdir: false

@@ -1,5 +1,5 @@
 # python -m experiments.probe encoder=RUN_DIR|random|pixels [out=DIR] [data.path=P] [key=value ...]
-# Schema: exumi_jax/training/probe.py::ProbeConfig (unknown keys are errors). Linear probes of a
+# Schema: exumi_jax/studies/probe.py::ProbeConfig (unknown keys are errors). Linear probes of a
 # frozen tactile encoder on the synthetic ground truth of the current frame (forces, contact
 # centre, slip, object), fit on training chunks, scored on the fixed validation chunks of the
 # held-out episodes. The floors: encoder=random, a randomly initialised TPP of model.*, and
@@ -10,12 +10,5 @@ defaults:
   - probe_schema
   - data: synthetic
   - model: tiny
-  - override hydra/job_logging: stdout
+  - common/entry_point
   - _self_
-
-hydra:
-  run:
-    dir: .
-  output_subdir: null
-  job:
-    chdir: false

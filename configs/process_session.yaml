@@ -2,12 +2,5 @@
 # Schema: experiments/process_session.py::ProcessSessionConfig (unknown keys are errors).
 defaults:
   - process_session_schema
-  - override hydra/job_logging: stdout
+  - common/entry_point
   - _self_
-
-hydra:
-  run:
-    dir: .
-  output_subdir: null
-  job:
-    chdir: false

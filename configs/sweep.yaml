@@ -1,5 +1,5 @@
 # python -m experiments.sweep out=DIR [seeds=[0,1,2]] [ablations=[full,no_action]] [key=value ...]
-# Schema: exumi_jax/training/sweep.py::SweepConfig (unknown keys are errors). Every run gets the
+# Schema: exumi_jax/studies/sweep.py::SweepConfig (unknown keys are errors). Every run gets the
 # same data, model, trainer and pipeline settings (the groups and keys of experiments.pretrain),
 # its ablation preset (configs/ablation/) and trainer.seed; runs go to DIR/runs/<ablation>_seed<N>.
 # Finished runs are not rerun, interrupted ones resume. Writes DIR/results.csv, DIR/table.md
@@ -12,12 +12,5 @@ defaults:
   - data: synthetic
   - model: tiny
   - trainer: default
-  - override hydra/job_logging: stdout
+  - common/entry_point
   - _self_
-
-hydra:
-  run:
-    dir: .
-  output_subdir: null
-  job:
-    chdir: false

@@ -1,9 +1,9 @@
 # python -m experiments.train_policy task=pull_drawer|peg_in_hole|put_ball
 #   tactile=none|direct|byol|tpp [encoder_checkpoint=RUN_DIR] [run_dir=D] [trainer.max_steps=N]
-# Schema: exumi_jax/training/policy_train.py::PolicyTrainConfig (unknown keys are errors);
-# policy.* is exumi_jax/models/policy.py::PolicyConfig (ViT, denoiser, DDIM steps), data.* the
+# Schema: exumi_jax/policy/config.py::PolicyTrainConfig (unknown keys are errors);
+# policy.* is exumi_jax/models/policy.py::PolicyConfig (ViT, denoiser, DDIM steps), policy_data.* the
 # episode split (exumi_jax/data/policy_samples.py::PolicyDataConfig), trainer.* the optimizer and
-# loop (exumi_jax/training/config.py::TrainerConfig; policy defaults in the schema), env.* the
+# loop (exumi_jax/engine/config.py::TrainerConfig; policy defaults in the schema), env.* the
 # renderer used when demonstrations are collected (exumi_jax/sim/tasks/base.py::TaskConfig).
 # demos: a store from experiments.collect_demos (default data/demos_<task>.zarr, collected when
 # missing with demos_episodes=150); max_demos=N trains on its first N episodes only.
@@ -12,12 +12,5 @@
 # run_dir default: runs/policy_<task>_<tactile>. Re-running resumes (as experiments.pretrain).
 defaults:
   - train_policy_schema
-  - override hydra/job_logging: stdout
+  - common/entry_point
   - _self_
-
-hydra:
-  run:
-    dir: .
-  output_subdir: null
-  job:
-    chdir: false

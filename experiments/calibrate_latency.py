@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from exumi_jax.cli import hydra_entry_point
-from exumi_jax.data.latency import AXES, LatencyError, calibrate_latency
+from exumi_jax.data.raw.latency import AXES, LatencyError, calibrate_latency
 
 
 @dataclass

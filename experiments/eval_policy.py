@@ -61,8 +61,8 @@ def controller_for(cfg: EvalPolicyConfig):
         if cfg.policy == "random":
             return env, RandomController(env)
         return env, make_expert(env, blind=cfg.policy == "expert_blind")
-    from exumi_jax.training.policy_runner import PolicyController
-    from exumi_jax.training.policy_train import load_policy
+    from exumi_jax.policy.runner import PolicyController
+    from exumi_jax.policy.trainer import load_policy
 
     policy = load_policy(cfg.policy)
     if policy.task != cfg.task:

@@ -6,7 +6,7 @@
 A ``train_policy`` run exports its policy, a pretraining run (TPP or BYOL) its tactile
 encoder; ``what=tactile_encoder`` on a policy with a frozen encoder exports that encoder.
 Load the artifact on the robot computer with ``exumi_jax.deploy.load(DIR)`` (jax + numpy
-only). See :mod:`exumi_jax.training.export` and :mod:`exumi_jax.deploy`.
+only). See :mod:`exumi_jax.export` and :mod:`exumi_jax.deploy`.
 """
 
 from __future__ import annotations
@@ -49,7 +49,7 @@ class ExportConfig:
 def run(cfg: ExportConfig) -> Path:
     import json
 
-    from exumi_jax.training.export import export
+    from exumi_jax.export import export
 
     out = export(
         cfg.checkpoint, cfg.out, cfg.what, cfg.step,

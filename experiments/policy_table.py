@@ -1,4 +1,4 @@
-"""The policy table on the simulated tactile tasks (see exumi_jax/training/policy_table.py).
+"""The policy table on the simulated tactile tasks (see exumi_jax/studies/policy_table.py).
 
     python -m experiments.policy_table out=sweeps/policy_table
     python -m experiments.policy_table out=D tasks=[peg_in_hole] demos=[30] trainer.max_steps=500
@@ -21,7 +21,7 @@ if __name__ == "__main__":  # first: glibc reads GLIBC_TUNABLES only at process 
 from pathlib import Path
 
 from exumi_jax.cli import hydra_entry_point
-from exumi_jax.training.policy_table import PolicyTableConfig, run_table
+from exumi_jax.studies.policy_table import PolicyTableConfig, run_table
 
 
 def policy_table(cfg: PolicyTableConfig) -> list:

@@ -17,16 +17,17 @@ if __name__ == "__main__":  # first: glibc reads GLIBC_TUNABLES only at process 
 # ruff: noqa: E402  (the heavy imports come after the re-exec)
 
 from exumi_jax.cli import hydra_entry_point
-from exumi_jax.training.config import PretrainConfig
-from exumi_jax.training.methods import get_method
-from exumi_jax.training.pretrain import run
+from exumi_jax.pretraining.config import PretrainConfig
+from exumi_jax.pretraining.trainer import run
+from exumi_jax.sim.default_dataset import resolve_dataset
 
 
 def pretrain(cfg: PretrainConfig) -> dict:
-    result = run(cfg)
-    train, ev = result["train"], result["eval"]
+    # the data first: data.path, or the built-in default (generated once into the cache)
+    result = run(cfg, data_path=resolve_dataset(cfg.data))
+    train = result["train"]
     print(f"step {result['step']}: train loss {train.get('train/loss', float('nan')):.4f}")
-    print(get_method(cfg.method).summary(ev))
+    print(result["summary"])
     print(f"checkpoints: {result['checkpoints']}")
     return result
 

@@ -4,13 +4,13 @@
     python -m experiments.probe encoder=random model=tiny                # the random-init floor
     python -m experiments.probe encoder=pixels model=tiny                # the raw-pixel floor
 
-Writes ``probe.json`` (one entry per label) and ``probe.md``; see exumi_jax/training/probe.py.
+Writes ``probe.json`` (one entry per label) and ``probe.md``; see exumi_jax/studies/probe.py.
 """
 
 from __future__ import annotations
 
 from exumi_jax.cli import hydra_entry_point
-from exumi_jax.training.probe import ProbeConfig, probe_table, run_probe
+from exumi_jax.studies.probe import ProbeConfig, probe_table, run_probe
 
 
 def probe(cfg: ProbeConfig) -> dict:

@@ -3,7 +3,7 @@
     python -m experiments.process_session session=DIR out=dataset.zarr [latency_s=0.087]
         [video_starts=starts.json] [resolution=224] [rgb_resolution=224] [min_frames=30] ...
 
-Every key of :class:`exumi_jax.data.session.ProcessConfig` can be set. Appends to ``out`` if
+Every key of :class:`exumi_jax.data.raw.session.ProcessConfig` can be set. Appends to ``out`` if
 it exists (re-running is idempotent). Writes ``DIR/processed/report.json`` (and
 ``latency.json`` + plot when the latency is fitted here) and prints the report table.
 Each video starts at its GoPro timecode (to the frame), else its MP4 creation time (1 s);
@@ -17,7 +17,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from exumi_jax.cli import hydra_entry_point
-from exumi_jax.data.session import ProcessConfig, format_report, process_session
+from exumi_jax.data.raw.session import ProcessConfig, format_report, process_session
 
 
 @dataclass

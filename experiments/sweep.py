@@ -21,13 +21,13 @@ if __name__ == "__main__":  # first: glibc reads GLIBC_TUNABLES only at process 
 import time
 
 from exumi_jax.cli import hydra_entry_point
-from exumi_jax.training.sweep import (
+from exumi_jax.studies.sweep import (
     SweepConfig,
     persistent_compile_cache,
     run_probes,
     run_sweep,
 )
-from exumi_jax.training.sweep_table import write_probe_results, write_results
+from exumi_jax.studies.sweep_table import write_probe_results, write_results
 
 
 def sweep(cfg: SweepConfig) -> dict:

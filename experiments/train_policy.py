@@ -4,16 +4,24 @@
         [encoder_checkpoint=RUN_DIR] [run_dir=D] [trainer.max_steps=N] [max_demos=30]
 
 Missing demonstrations (``demos=``, default ``data/demos_<task>.zarr``) are collected first.
-Re-running the same command resumes from ``run_dir``. See exumi_jax/training/policy_train.py.
+Re-running the same command resumes from ``run_dir``. See exumi_jax/policy/trainer.py.
 """
 
 from __future__ import annotations
 
+from pathlib import Path
+
 from exumi_jax.cli import hydra_entry_point
-from exumi_jax.training.policy_train import PolicyTrainConfig, run
+from exumi_jax.policy.config import PolicyTrainConfig
+from exumi_jax.policy.trainer import run
+from exumi_jax.sim.tasks.demos import collect_demos
 
 
 def train_policy(cfg: PolicyTrainConfig) -> dict:
+    demos = Path(cfg.demos)
+    if not demos.exists():  # the data first
+        print(f"{demos} not found: collecting {cfg.demos_episodes} expert demonstrations")
+        collect_demos(cfg.task, demos, cfg.demos_episodes, 0, cfg.env)
     result = run(cfg)
     train, ev = result["train"], result["eval"]
     print(f"step {result['step']}: train loss {train.get('train/loss', float('nan')):.4f}")

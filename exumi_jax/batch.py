@@ -3,7 +3,7 @@ observation and action keys (at the end), in one place.
 
 The data pipeline (:mod:`exumi_jax.data.pipeline`) makes these samples, the model
 (:class:`exumi_jax.models.tpp.TPP`, ``TPP.batch_keys``) reads them, and the training step
-(:func:`exumi_jax.training.step.shard_batch`) moves exactly the model's keys to the devices.
+(:func:`exumi_jax.engine.step.shard_batch`) moves exactly the model's keys to the devices.
 This module imports nothing, so every layer, ``models`` included, may import it.
 
 | key | shape (batched) | dtype | meaning |

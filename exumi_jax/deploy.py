@@ -1,7 +1,8 @@
 """Run an exported policy or tactile encoder on the robot computer: jax, numpy and the stdlib only.
 
 ``python -m experiments.export checkpoint=RUN_DIR out=DIR`` writes an artifact directory;
-this module loads it without the training stack (no flax, no Hydra, no model code)::
+this module loads it without the training stack (no flax, no Hydra, no model code; of the
+package only the numpy pose helpers of :mod:`exumi_jax.geometry`)::
 
     from exumi_jax import deploy
 
@@ -39,6 +40,9 @@ from typing import Any
 import jax
 import numpy as np
 
+from exumi_jax import geometry
+from exumi_jax.geometry import pose_mats, rotvec_to_mat  # part of this module's API too
+
 __all__ = [
     "FORMAT",
     "FORMAT_VERSION",
@@ -49,6 +53,7 @@ __all__ = [
     "TactileProcessor",
     "chunk_to_actions",
     "pose_mats",
+    "rotvec_to_mat",
     "sha256_file",
 ]
 
@@ -234,65 +239,16 @@ class TactileProcessor:
 
 
 # ------------------------------------------------------------------------ poses (UMI)
-def rotvec_to_mat(rotvec: np.ndarray) -> np.ndarray:
-    """Axis-angle ``(..., 3)`` rad -> rotation matrices ``(..., 3, 3)`` (Rodrigues)."""
-    rv = np.asarray(rotvec, np.float64)
-    angle = np.linalg.norm(rv, axis=-1)[..., None, None]
-    k = np.zeros(rv.shape[:-1] + (3, 3))
-    k[..., 0, 1], k[..., 0, 2], k[..., 1, 2] = -rv[..., 2], rv[..., 1], -rv[..., 0]
-    k = k - np.swapaxes(k, -1, -2)  # the cross-product matrix of rv
-    small = angle < 1e-8  # sin(a)/a -> 1, (1 - cos a)/a^2 -> 1/2
-    safe = np.where(small, 1.0, angle)
-    a = np.where(small, 1.0 - angle**2 / 6, np.sin(safe) / safe)
-    b = np.where(small, 0.5 - angle**2 / 24, (1 - np.cos(safe)) / safe**2)
-    return np.eye(3) + a * k + b * (k @ k)
-
-
-def pose_mats(pos: np.ndarray, rotvec: np.ndarray) -> np.ndarray:
-    """``pos (..., 3)`` m + axis-angle ``(..., 3)`` -> homogeneous ``(..., 4, 4)``."""
-    out = np.zeros(np.shape(pos)[:-1] + (4, 4))
-    out[..., :3, :3] = rotvec_to_mat(rotvec)
-    out[..., :3, 3] = pos
-    out[..., 3, 3] = 1.0
-    return out
-
-
-def _relative(ref: np.ndarray, pose: np.ndarray) -> np.ndarray:
-    """``inv(ref) @ pose`` for rigid transforms (``ref`` broadcasts)."""
-    rt = np.swapaxes(ref[..., :3, :3], -1, -2)
-    inv = np.zeros_like(ref)
-    inv[..., :3, :3] = rt
-    inv[..., :3, 3] = -np.einsum("...ij,...j->...i", rt, ref[..., :3, 3])
-    inv[..., 3, 3] = 1.0
-    return inv @ pose
-
-
-def _rot6d_rows_to_mat(d6: np.ndarray) -> np.ndarray:
-    """rot6d ``(N, 6)`` (two rows) -> ``(N, 3, 3)`` by Gram-Schmidt; a degenerate rot6d (a
-    network output with both rows ~0 or parallel) keeps the identity."""
-    d6 = np.array(d6, np.float64)
-    a, b = d6[:, :3], d6[:, 3:]
-    n1 = np.linalg.norm(a, axis=1)
-    b = b - np.sum(a * b, axis=1, keepdims=True) * a / np.maximum(n1, 1e-12)[:, None] ** 2
-    n2 = np.linalg.norm(b, axis=1)
-    bad = (n1 < 1e-6) | (n2 < 1e-6)
-    d6[bad] = [1.0, 0.0, 0.0, 0.0, 1.0, 0.0]
-    r1 = d6[:, :3] / np.linalg.norm(d6[:, :3], axis=1, keepdims=True)
-    r2 = d6[:, 3:] - np.sum(r1 * d6[:, 3:], axis=1, keepdims=True) * r1
-    r2 = r2 / np.linalg.norm(r2, axis=1, keepdims=True)
-    return np.stack([r1, r2, np.cross(r1, r2)], axis=1)
-
-
 def chunk_to_actions(chunk: np.ndarray, current: np.ndarray, width: float) -> np.ndarray:
     """Un-normalized relative chunk ``(Ta, 10)``, the current pose ``(4, 4)`` and width (m) ->
-    absolute actions ``(Ta, 10)`` float32: position (m), rot6d (first two rows), width (m)."""
+    absolute actions ``(Ta, 10)`` float32: position (m), rot6d (first two rows), width (m).
+
+    A degenerate rot6d in the chunk (both rows ~0 or parallel) keeps the current orientation:
+    the robot must be commanded something every control step."""
     chunk = np.asarray(chunk, np.float64)
-    rel = np.zeros((len(chunk), 4, 4))
-    rel[:, :3, :3] = _rot6d_rows_to_mat(chunk[:, 3:9])
-    rel[:, :3, 3] = chunk[:, :3]
-    rel[:, 3, 3] = 1.0
-    world = np.asarray(current, np.float64)[None] @ rel
-    rot6d = world[:, :2, :3].reshape(len(chunk), 6)
+    rot = geometry.rot6d_to_mat(chunk[:, 3:9], degenerate="identity", eps=1e-6)
+    world = np.asarray(current, np.float64) @ geometry.pos_rotmat_to_mat(chunk[:, :3], rot)
+    rot6d = geometry.mat_to_rot6d(world[:, :3, :3])
     return np.concatenate([world[:, :3, 3], rot6d, width + chunk[:, 9:10]], axis=1).astype(
         np.float32
     )
@@ -410,10 +366,10 @@ class Policy(_Artifact):
         poses = pose_mats(np.stack([o["robot0_eef_pos"] for o in h], 1),
                           np.stack([o["robot0_eef_rot_axis_angle"] for o in h], 1))  # fmt: skip
         widths = np.stack([o["robot0_gripper_width"][:, 0] for o in h], 1).astype(np.float64)
-        rel = _relative(poses[:, -1:], poses[:, steps])  # (B, To, 4, 4)
+        rel = geometry.relative_pose(poses[:, -1:], poses[:, steps])  # (B, To, 4, 4)
         b = rel.shape[0]
         prop = np.concatenate(
-            [rel[..., :3, 3], rel[..., :2, :3].reshape(b, len(steps), 6), widths[:, steps, None]],
+            [rel[..., :3, 3], geometry.mat_to_rot6d(rel[..., :3, :3]), widths[:, steps, None]],
             axis=-1,
         ).astype(np.float32)
         mean, std = self.stats["proprio"]

@@ -1,17 +1,10 @@
 """glibc ``malloc`` settings for training processes, applied by re-executing the entry point.
 
-XLA:CPU allocates a step's temporaries as one block per execution (``model=tiny``, batch 16:
-0.37 GB) and frees it at the end of the step. That block is far above glibc's largest
-``mmap`` threshold (32 MB), so every step maps fresh pages, the kernel zeroes them on first
-touch and unmaps them again; the many small per-thread allocations around it grow and shrink
-the thread arenas with ``mprotect``. Measured on the 2-core reference machine (tiny, batch 16,
-30 steps on one batch, ``strace -c`` and ``getrusage``):
-
-| ``GLIBC_TUNABLES`` | s/step | kernel s/step | page faults/step |
-|---|---|---|---|
-| (none) | 0.75-0.81 | 0.32-0.35 | 110,000 |
-| ``glibc.malloc.hugetlb=1`` | 0.69 | 0.24 | 4,600 |
-| + ``trim_threshold`` 16 GiB, ``top_pad`` 256 MiB (:data:`TUNABLES`) | 0.62 | 0.14 | 800 |
+XLA:CPU allocates a step's temporaries as one block per execution and frees it at the end of
+the step. That block is far above glibc's largest ``mmap`` threshold (32 MB), so every step maps
+fresh pages, the kernel zeroes them on first touch and unmaps them again; the many small
+per-thread allocations around it grow and shrink the thread arenas with ``mprotect``
+(``docs/results/malloc_tunables.md`` has the step times and page faults with and without).
 
 ``hugetlb=1`` asks for transparent huge pages on malloc's mappings (512 x fewer faults where
 the kernel allows them, ``madvise`` mode included); the large ``trim_threshold`` and

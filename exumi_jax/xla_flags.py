@@ -1,18 +1,17 @@
 """XLA:CPU defaults for training on a workstation CPU, added to ``XLA_FLAGS`` on import.
 
-Measured on the 2-core reference machine at ``model=paper`` (``benchmarks/train_step.py``):
+Chosen for ``model=paper`` on a 2-core CPU (``benchmarks/train_step.py`` and
+``benchmarks/xla_memory.py`` measure them; see ``docs/performance.md``):
 
 - ``xla_cpu_enable_concurrency_optimized_scheduler=false``: XLA:CPU's default scheduler orders
   operations for concurrency, which keeps rematerialised activations alive as long as stored
   ones, so ``jax.checkpoint`` saved no memory at all; the memory-minimising scheduler lets the
-  per-frame VAE checkpoints work (3.2 -> 2.7 GB of temporaries). Since the VAE's and the
-  transformer stacks' remat fix their backward pass's order by data dependencies
-  (``models/layers.py``), it matters less: 1.54 GB of temporaries with it, 1.91 GB without
-  (``benchmarks/xla_memory.py --model paper``, AMD VM, session 18).
+  per-frame VAE checkpoints work. Since the VAE's and the transformer stacks' remat fix their
+  backward pass's order by data dependencies (``models/layers.py``), it matters less, but it
+  still lowers the paper step's temporaries.
 - ``xla_cpu_experimental_ynn_fusion_type=`` (empty: no YNNPACK fusions): YNNPACK runs a 3 x 3
-  convolution's weight gradient 2.2x slower than Eigen (``benchmarks/xla_cpu_kernels.py``;
-  forward and input gradient are equal), so a VAE ResBlock's forward + backward is 1.6x faster
-  without it.
+  convolution's weight gradient slower than Eigen (``benchmarks/xla_cpu_kernels.py``; forward
+  and input gradient are equal), so a VAE ResBlock's forward + backward is faster without it.
 
 Flags already in ``XLA_FLAGS`` win, and nothing is added when ``EXUMI_XLA_DEFAULTS=0`` or for a
 jaxlib other than the pinned minor version (unknown XLA flags abort the process). XLA reads the
@@ -32,8 +31,8 @@ CPU_DEFAULTS = {
     "xla_cpu_experimental_ynn_fusion_type": "",
 }
 # for a process pinned to one core beside others (``experiments.sweep parallel=2``): Eigen's
-# multi-threaded kernels only add synchronisation there; two such tiny-TPP processes train
-# 58.8 samples/s together against 49.8 for one process on both cores (session 12)
+# multi-threaded kernels only add synchronisation there, so two such tiny-TPP processes train
+# faster together than one process on both cores
 ONE_CORE = {"xla_cpu_multi_thread_eigen": "false"}
 _JAXLIB_MINOR = "0.10."
 

@@ -35,13 +35,13 @@ import pytest  # noqa: E402
 
 from exumi_jax.assets import SENSOR_LEFT  # noqa: E402
 from exumi_jax.data.policy_samples import PolicyDataConfig  # noqa: E402
+from exumi_jax.engine.config import TrainerConfig  # noqa: E402
 from exumi_jax.models.byol import BYOLConfig  # noqa: E402
 from exumi_jax.models.policy import PolicyConfig, ViTConfig  # noqa: E402
+from exumi_jax.policy.config import PolicyTrainConfig  # noqa: E402
 from exumi_jax.sim.synthetic import SyntheticConfig, generate_dataset  # noqa: E402
 from exumi_jax.sim.tasks import TaskConfig  # noqa: E402
 from exumi_jax.sim.tasks.demos import collect_demos  # noqa: E402
-from exumi_jax.training.config import TrainerConfig  # noqa: E402
-from exumi_jax.training.policy_train import PolicyTrainConfig  # noqa: E402
 
 # derived statistics (and generated defaults) go to a cache folder: keep the tests' own, so the
 # suite never reads or fills the user's ~/.cache/exumi_jax (subprocesses inherit it)
@@ -87,7 +87,7 @@ def tiny_policy_cfg(demos, run_dir, tactile="direct", steps=6) -> PolicyTrainCon
                          direct=BYOLConfig(channels=[8, 16], feature_dim=16))  # fmt: skip
     return PolicyTrainConfig(
         task="peg_in_hole", tactile=tactile, demos=str(demos), run_dir=str(run_dir),
-        policy=small, data=PolicyDataConfig(val_every=4),
+        policy=small, policy_data=PolicyDataConfig(val_every=4),
         trainer=TrainerConfig(lr=1e-3, warmup_steps=2, max_steps=steps, batch_size=8,
                               eval_every=steps, checkpoint_every=3, log_every=1, eval_batches=1),
         wandb="disabled",

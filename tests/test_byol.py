@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 from flax import nnx
 
+from exumi_jax.engine.state import OptimConfig, init_state, make_optimizer
+from exumi_jax.engine.step import ModelBinder, make_train_step
 from exumi_jax.models.byol import BYOL, BYOLConfig, augment, target_update
-from exumi_jax.training.state import OptimConfig, init_state, make_optimizer
-from exumi_jax.training.step import ModelBinder, make_train_step
 
 CFG = BYOLConfig(channels=[4, 8], feature_dim=12, hidden_dim=16, projection_dim=10)
 
@@ -115,7 +115,7 @@ def _run_cfg(data, run_dir, **top):
     from helpers import TINY_MODEL
 
     from exumi_jax.cli import to_dataclass
-    from exumi_jax.training.config import PretrainConfig
+    from exumi_jax.pretraining.config import PretrainConfig
 
     trainer = {"max_steps": 6, "batch_size": 4, "eval_every": 6, "checkpoint_every": 6,
                "log_every": 3, "warmup_steps": 2, "eval_batches": 2}  # fmt: skip
@@ -131,11 +131,11 @@ def test_method_byol_trains_through_the_pretraining_loop(tiny_dataset, tmp_path)
     import json
 
     from exumi_jax.cli import ConfigError
-    from exumi_jax.training import load_run
-    from exumi_jax.training.methods import get_method
-    from exumi_jax.training.model import model_with_params
-    from exumi_jax.training.pretrain import run
-    from exumi_jax.training.run_dir import ResumeMismatch
+    from exumi_jax.engine.errors import ResumeMismatch
+    from exumi_jax.pretraining import load_run
+    from exumi_jax.pretraining.methods import get_method
+    from exumi_jax.pretraining.model import model_with_params
+    from exumi_jax.pretraining.trainer import run
 
     cfg = _run_cfg(tiny_dataset, tmp_path / "b")
     res = run(cfg, progress=False, return_state=True)

@@ -13,8 +13,8 @@ from hydra import compose, initialize_config_dir
 
 import experiments.pretrain  # noqa: F401  (registers the pretrain schema with Hydra)
 from exumi_jax.cli import to_dataclass
-from exumi_jax.training.config import PretrainConfig
-from exumi_jax.training.model import build_model
+from exumi_jax.pretraining.config import PretrainConfig
+from exumi_jax.pretraining.model import build_model
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 INPUTS = ("tactile_history", "actions", "rgb")

@@ -15,11 +15,11 @@ from omegaconf import OmegaConf
 
 import experiments.pretrain  # noqa: F401  (registers the pretrain schema with Hydra)
 from exumi_jax.cli import ConfigError, to_dataclass
-from exumi_jax.models.tpp import TPPConfig
+from exumi_jax.models.tpp_config import TPPConfig
+from exumi_jax.pretraining.config import PretrainConfig, tpp_config
+from exumi_jax.pretraining.model import build_model
 from exumi_jax.sim.default_dataset import DataConfig, resolve_dataset
 from exumi_jax.sim.synthetic import SyntheticConfig
-from exumi_jax.training.config import PretrainConfig, tpp_config
-from exumi_jax.training.model import build_model
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 GROUPS = ("data", "model", "trainer", "ablation")

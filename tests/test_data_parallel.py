@@ -25,10 +25,10 @@ def test_one_step_on_four_devices_equals_one_device(data, tmp_path):
         from flax import nnx
         from exumi_jax.cli import to_dataclass
         from exumi_jax.data.pipeline import chunk_dataset
-        from exumi_jax.training.config import PretrainConfig
-        from exumi_jax.training.model import build_model
-        from exumi_jax.training.state import init_state
-        from exumi_jax.training.step import ModelBinder, make_mesh, make_train_step, replicate, shard_batch
+        from exumi_jax.pretraining.config import PretrainConfig
+        from exumi_jax.pretraining.model import build_model
+        from exumi_jax.engine.state import init_state
+        from exumi_jax.engine.step import ModelBinder, make_mesh, make_train_step, replicate, shard_batch
         assert len(jax.devices()) == 4
         cfg = to_dataclass({{"data": {{"path": {str(data)!r}}}, "model": {TINY_MODEL!r}}}, PretrainConfig)
         ds = chunk_dataset({str(data)!r}, seed=0, resolution=16, rgb_resolution=16, samples_per_epoch=4)

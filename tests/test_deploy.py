@@ -15,10 +15,10 @@ from conftest import tiny_policy_cfg
 from exumi_jax import deploy
 from exumi_jax.assets import SENSOR_LEFT
 from exumi_jax.data import tactile
+from exumi_jax.export import export
+from exumi_jax.policy.runner import PolicyController
+from exumi_jax.policy.trainer import load_policy, run
 from exumi_jax.sim.tasks import make_task
-from exumi_jax.training.export import export
-from exumi_jax.training.policy_runner import PolicyController
-from exumi_jax.training.policy_train import load_policy, run
 
 SEED = 1_000_000
 STEPS = 19  # three plans of 8 actions, the last one partly used
@@ -77,7 +77,7 @@ obs = np.load({str(tmp_path / "obs.npz")!r})
 policy.reset({SEED})
 acts = [policy({{k: obs[k][i][None] for k in obs.files}})[0] for i in range({STEPS})]
 np.save({str(tmp_path / "acts.npy")!r}, np.stack(acts))
-heavy = ("flax", "exumi_jax.models", "exumi_jax.training", "exumi_jax.sim", "cv2",
+heavy = ("flax", "exumi_jax.models", "exumi_jax.engine", "exumi_jax.pretraining", "exumi_jax.policy", "exumi_jax.studies", "exumi_jax.sim", "cv2",
          "optax", "orbax", "hydra")
 print(json.dumps({{"imported": sorted(m for m in sys.modules if m.startswith(heavy)),
                   "plans": policy.plans}}))

@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
+from exumi_jax.pretraining.quick_fit import fit_and_evaluate, small_frame_config
 from exumi_jax.sim.disc import DISC_ACTIONS, DISC_RESOLUTION, PRESS_STD, disc_batch
-from exumi_jax.training.quick_fit import fit_and_evaluate, small_frame_config
 
 STEPS = 150  # training steps of the learning check
 

@@ -6,8 +6,8 @@ import jax
 import numpy as np
 import pytest
 
-from exumi_jax.training.evaluation import beats_persistence_line, evaluate_predictions
-from exumi_jax.training.logger import MetricsLogger
+from exumi_jax.engine.logger import MetricsLogger
+from exumi_jax.pretraining.evaluation import beats_persistence_line, evaluate_predictions
 
 
 def _batches(rng, sizes=(3, 2), shape=(5, 7, 3)):

@@ -14,28 +14,50 @@ ALLOWED = {
     "assets": set(),
     "cli": set(),
     "batch": set(),
-    "deploy": set(),  # the robot computer's runtime: jax, numpy and the stdlib only (below)
+    # the robot computer's runtime: the numpy-only geometry, jax, numpy and the stdlib (below)
+    "deploy": {"geometry"},
     "hw": {"", "geometry", "hw"},
     "data": {"geometry", "hw", "batch", "data", "viz"},
     "sim": {"geometry", "assets", "hw", "batch", "data", "sim", "viz"},
     "models": {"batch", "models"},  # the batch contract imports nothing
-    "training": {
-        "",
+    # the engine imports no job: a trainer hands it a Job
+    "engine": {"cli", "batch", "viz", "engine"},
+    # the trainers own their config, job, resume keys and evaluator
+    "pretraining": {"cli", "batch", "data", "models", "sim", "engine", "pretraining"},
+    "policy": {
         "cli",
         "geometry",
-        "assets",
         "batch",
         "deploy",
         "data",
         "models",
-        "training",
+        "sim",
+        "engine",
+        "pretraining",
+        "policy",
+    },  # fmt: skip
+    # the studies sit above the trainers
+    "studies": {
+        "",
+        "cli",
+        "geometry",
+        "batch",
+        "data",
+        "models",
         "sim",
         "viz",
+        "engine",
+        "pretraining",
+        "policy",
+        "studies",
         "xla_flags",  # the sweep's one-core workers add their flags
     },  # fmt: skip
+    # a run -> a deployment artifact, beside the runtime it is read by
+    "export": {"", "assets", "batch", "data", "deploy", "engine", "pretraining", "policy"},
 }
-# training reaches sim only through the default-dataset resolver and the tasks' interface
-# (environments, experts, demonstrations, evaluation), never the play world's internals
+# the trainers and studies reach sim only through the default-dataset resolver and the tasks'
+# interface (environments, experts, demonstrations, evaluation), never the play world's internals
+ABOVE_SIM = ("engine", "pretraining", "policy", "studies", "export")
 TRAINING_SIM = ("exumi_jax.sim.default_dataset", "exumi_jax.sim.tasks")
 
 
@@ -73,25 +95,37 @@ def test_every_module_imports_only_downwards():
                 target = ""
             if target not in ALLOWED[part]:
                 problems.append(f"{rel}:{line} imports {module}")
-            elif part == "training" and target == "sim" and not module.startswith(TRAINING_SIM):
+            elif part in ABOVE_SIM and target == "sim" and not module.startswith(TRAINING_SIM):
                 problems.append(f"{rel}:{line} imports {module} (only {TRAINING_SIM})")
     assert not problems, "\n".join(problems)
 
 
 def test_the_rule_sees_a_violation(tmp_path):
     bad = tmp_path / "x.py"
-    bad.write_text("from exumi_jax.training.state import init_state\nimport exumi_jax.sim.play\n")
-    assert [_part(m) for m, _ in _imports(bad)] == ["training", "sim"]
+    bad.write_text("from exumi_jax.engine.state import init_state\nimport exumi_jax.sim.play\n")
+    assert [_part(m) for m, _ in _imports(bad)] == ["engine", "sim"]
 
 
 def test_the_deploy_runtime_imports_only_jax_numpy_and_the_stdlib():
     import sys
 
-    path = PACKAGE / "deploy.py"
+    roots = set()
+    for path in (PACKAGE / "deploy.py", PACKAGE / "geometry.py"):
+        roots |= _third_party_roots(path, sys.stdlib_module_names)
+    assert roots == {"jax", "numpy"}
+
+
+def _third_party_roots(path: Path, stdlib) -> set[str]:
+    """The top-level modules ``path`` imports that are neither the stdlib nor ``exumi_jax``'s
+    numpy-only geometry (any other part of the package counts)."""
     roots = set()
     for node in ast.walk(ast.parse(path.read_text(), str(path))):
         if isinstance(node, ast.Import):
             roots |= {a.name.split(".")[0] for a in node.names}
         elif isinstance(node, ast.ImportFrom) and node.level == 0:
-            roots.add(node.module.split(".")[0])
-    assert roots - sys.stdlib_module_names == {"jax", "numpy"}
+            geometry = node.module == "exumi_jax.geometry" or (
+                node.module == "exumi_jax" and [a.name for a in node.names] == ["geometry"]
+            )
+            if not geometry:
+                roots.add(node.module.split(".")[0])
+    return roots - stdlib

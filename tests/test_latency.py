@@ -8,15 +8,15 @@ import cv2
 import numpy as np
 import pytest
 
-from exumi_jax.data.latency import (
+from exumi_jax.data.raw.latency import (
     LatencyError,
     _marker_x,
     calibrate_latency,
     estimate_latency,
     load_fisheye_intrinsics,
 )
-from exumi_jax.data.video_meta import mp4_creation_time
-from exumi_jax.sim.synthetic_sweep import SweepConfig, render_sweep
+from exumi_jax.data.raw.video_meta import mp4_creation_time
+from exumi_jax.sim.synthetic_sweep import ArucoSweepConfig, render_sweep
 
 SMALL = dict(seconds=8.0, width=320, height=180, px_per_m=900.0)
 
@@ -24,12 +24,14 @@ SMALL = dict(seconds=8.0, width=320, height=180, px_per_m=900.0)
 @pytest.fixture(scope="module")
 def sweep30(tmp_path_factory):
     path = tmp_path_factory.mktemp("sweep") / "sweep30.mp4"
-    return path, render_sweep(path, SweepConfig(**SMALL))
+    return path, render_sweep(path, ArucoSweepConfig(**SMALL))
 
 
 @pytest.mark.parametrize("fps", [30.0, 60.0])
 def test_recovers_the_latency_under_a_millisecond(tmp_path, fps):
-    cfg = SweepConfig(**SMALL, fps=fps, latency=-0.0417 if fps == 60 else 0.1234, seed=int(fps))
+    cfg = ArucoSweepConfig(
+        **SMALL, fps=fps, latency=-0.0417 if fps == 60 else 0.1234, seed=int(fps)
+    )
     truth = render_sweep(tmp_path / "s.mp4", cfg)
     res = calibrate_latency(
         tmp_path / "s.mp4", truth.pose_time, truth.pose, tmp_path / "lat.json", progress=False
@@ -56,10 +58,10 @@ def test_fit_is_scale_and_sign_free_and_widens_beyond_the_initial_range(sweep30)
 
 def test_no_marker_small_motion_and_no_overlap_fail_with_reasons(tmp_path, sweep30):
     path, truth = sweep30
-    blank = render_sweep(tmp_path / "blank.mp4", SweepConfig(**SMALL, occluded_share=1.0))
+    blank = render_sweep(tmp_path / "blank.mp4", ArucoSweepConfig(**SMALL, occluded_share=1.0))
     with pytest.raises(LatencyError, match="no marker seen"):
         calibrate_latency(tmp_path / "blank.mp4", blank.pose_time, blank.pose, progress=False)
-    still = render_sweep(tmp_path / "still.mp4", SweepConfig(**{**SMALL, "px_per_m": 1.0}))
+    still = render_sweep(tmp_path / "still.mp4", ArucoSweepConfig(**{**SMALL, "px_per_m": 1.0}))
     with pytest.raises(LatencyError, match="motion too small"):
         calibrate_latency(tmp_path / "still.mp4", still.pose_time, still.pose, progress=False)
     with pytest.raises(LatencyError, match="no overlap in time"):
@@ -93,7 +95,7 @@ def test_video_start_does_not_depend_on_the_time_zone(sweep30):
     finally:
         os.environ.pop("TZ") if old is None else os.environ.__setitem__("TZ", old)
         time.tzset()
-    assert got == [float(SweepConfig().start)] * 3
+    assert got == [float(ArucoSweepConfig().start)] * 3
 
 
 def test_fisheye_intrinsics_give_metric_marker_position(tmp_path):

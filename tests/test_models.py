@@ -7,12 +7,13 @@ import optax
 import pytest
 from flax import nnx
 
+from exumi_jax.engine.state import OptimConfig, init_state, make_optimizer
+from exumi_jax.engine.step import ModelBinder
 from exumi_jax.models.diffusion import CosineSchedule, DiffusionConfig, ddim_sample
 from exumi_jax.models.fusion import FusionConfig
-from exumi_jax.models.tpp import TPP, TPPConfig
+from exumi_jax.models.tpp import TPP
+from exumi_jax.models.tpp_config import TPPConfig
 from exumi_jax.models.vae import VAE, VAEConfig, kl_divergence, upsample_conv
-from exumi_jax.training.state import OptimConfig, init_state, make_optimizer
-from exumi_jax.training.step import ModelBinder
 
 A = 11
 
@@ -316,8 +317,8 @@ def test_bfloat16_loss_runs():
 def test_running_target_stats_are_set_by_the_train_step_not_by_adam(trained3):
     """The running RMS of the target: Adam (with weight decay) leaves it alone, the train step
     writes the loss's bias-corrected EMA into it, and it scales what the head generates."""
-    from exumi_jax.training.state import set_running_stats
-    from exumi_jax.training.step import make_train_step
+    from exumi_jax.engine.state import set_running_stats
+    from exumi_jax.engine.step import make_train_step
 
     cfg = tiny_cfg()
     bind, before, after, batch = trained3

@@ -21,9 +21,9 @@ import numpy as np
 import pytest
 from helpers import tiny_train_data
 
-from exumi_jax.training.distributed import ENV_KEYS, initialize
-from exumi_jax.training.loop import _check_processes
-from exumi_jax.training.run_dir import ResumeMismatch
+from exumi_jax.engine.distributed import ENV_KEYS, initialize
+from exumi_jax.engine.errors import ResumeMismatch
+from exumi_jax.engine.loop import _check_processes
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -143,7 +143,7 @@ def test_coordinator_settings_are_all_or_nothing():
 def test_tpp_eval_sums_over_processes_equal_one_process(monkeypatch):
     # two "processes" each evaluate half of every batch; adding their sums (what
     # sum_over_processes does through the collectives) gives the one-process metrics
-    from exumi_jax.training import evaluation
+    from exumi_jax.pretraining import evaluation
 
     rng = np.random.default_rng(0)
     true = rng.random((6, 4, 5, 3, 3))

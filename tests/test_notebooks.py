@@ -14,7 +14,7 @@ from exumi_jax.data.chunks import ChunkConfig, ChunkIndex
 from exumi_jax.data.explore import activity_summary, episode_table
 from exumi_jax.data.stats import frame_activity
 from exumi_jax.data.store import open_dataset
-from exumi_jax.training.sweep_table import read_results, write_results
+from exumi_jax.studies.sweep_table import read_results, write_results
 
 NOTEBOOKS = Path(__file__).resolve().parents[1] / "notebooks"
 
@@ -68,7 +68,7 @@ def test_notebook_dataset_explorer(tiny_dataset, tmp_path):
 
 
 def test_notebook_session_qa(tmp_path):
-    from exumi_jax.data.session import ProcessConfig, process_session
+    from exumi_jax.data.raw.session import ProcessConfig, process_session
     from exumi_jax.sim.synthetic_session import SessionConfig, make_session
 
     root = tmp_path / "session"

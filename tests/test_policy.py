@@ -9,10 +9,10 @@ import pytest
 from flax import nnx
 
 from exumi_jax.batch import ACTION, OBS_PROPRIO, OBS_RGB, OBS_TACTILE
+from exumi_jax.engine.state import OptimConfig, init_state, make_optimizer
+from exumi_jax.engine.step import ModelBinder, make_train_step
 from exumi_jax.models.byol import BYOL, BYOLConfig
 from exumi_jax.models.policy import DiffusionPolicy, PolicyConfig, ViTConfig
-from exumi_jax.training.state import OptimConfig, init_state, make_optimizer
-from exumi_jax.training.step import ModelBinder, make_train_step
 
 ENC = BYOLConfig(channels=[4, 8], feature_dim=12, hidden_dim=16, projection_dim=10)
 

@@ -9,7 +9,7 @@ from helpers import TINY_MODEL
 
 from exumi_jax.cli import to_dataclass
 from exumi_jax.sim.synthetic import SyntheticConfig, generate_dataset
-from exumi_jax.training.policy_table import PolicyTableConfig, run_table
+from exumi_jax.studies.policy_table import PolicyTableConfig, run_table
 
 TINY_POLICY = {
     "vit": {"patch_size": 8, "width": 16, "depth": 1, "heads": 2, "keypoints": 4},
@@ -26,7 +26,7 @@ def test_policy_table_runs_once_and_writes_the_table(tmp_path, monkeypatch):
     cfg = to_dataclass(
         {
             "out": str(tmp_path / "table"), "tasks": ["peg_in_hole"], "tactile": ["byol", "tpp"],
-            "demos": [4], "episodes": 2, "data": {"path": str(play)}, "model": TINY_MODEL,
+            "demos": [4], "episodes": 2, "pretrain_data": {"path": str(play)}, "model": TINY_MODEL,
             "pretrain_trainer": {"max_steps": 2, "batch_size": 4, "eval_every": 2, **STEPS},
             "env": {"tactile_resolution": 16, "rgb_resolution": 16},
             "policy": TINY_POLICY,
@@ -49,13 +49,13 @@ def test_policy_table_runs_once_and_writes_the_table(tmp_path, monkeypatch):
         assert len(list(csv.DictReader(f))) == len(rows)
 
     # a rerun trains and evaluates nothing again
-    import exumi_jax.training.policy_train as pt
+    import exumi_jax.policy.trainer as pt
 
     def refuse(*a, **k):
         raise AssertionError("retrained a finished policy")
 
     monkeypatch.setattr(pt, "run", refuse)
-    import exumi_jax.training.policy_table as tab
+    import exumi_jax.studies.policy_table as tab
 
     monkeypatch.setattr(tab, "evaluate", refuse)
     again = run_table(cfg)
@@ -63,7 +63,7 @@ def test_policy_table_runs_once_and_writes_the_table(tmp_path, monkeypatch):
 
 
 def test_successes_are_split_by_a_categorical_hidden_condition(tmp_path):
-    from exumi_jax.training.policy_table import _row, by_condition, write_table
+    from exumi_jax.studies.policy_table import _row, by_condition, write_table
 
     def result(pairs):
         outs = [{"success": s, "final": {"load": load, "opened_m": 0.01}} for load, s in pairs]

@@ -21,11 +21,11 @@ from exumi_jax.data.policy_samples import (
     pose_mats,
     relative_actions,
 )
+from exumi_jax.policy.runner import PolicyController, chunk_to_actions
+from exumi_jax.policy.trainer import load_policy, run
 from exumi_jax.sim.tasks import make_expert, make_task
 from exumi_jax.sim.tasks.demos import collect_demos
 from exumi_jax.sim.tasks.rollout import rollout
-from exumi_jax.training.policy_runner import PolicyController, chunk_to_actions
-from exumi_jax.training.policy_train import load_policy, run
 
 
 @pytest.fixture(scope="module")

@@ -13,8 +13,8 @@ from helpers import TINY_MODEL
 
 from exumi_jax.data.pipeline import ChunkSource, PipelineConfig
 from exumi_jax.data.store import open_dataset
-from exumi_jax.training.linear_probe import fit_probe
-from exumi_jax.training.probe import LABELS, probe_labels
+from exumi_jax.studies.linear_probe import fit_probe
+from exumi_jax.studies.probe import LABELS, probe_labels
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -23,15 +23,11 @@ from helpers import TINY_MODEL, read_only, tree_digest
 from hydra import compose, initialize_config_dir
 
 from exumi_jax.cli import ConfigError, to_dataclass
+from exumi_jax.engine.errors import NoUsableCheckpoint, ResumeMismatch, RunDirLocked
+from exumi_jax.engine.resume import check_resume
+from exumi_jax.pretraining.config import RESUME_KEYS, PretrainConfig
+from exumi_jax.pretraining.trainer import run
 from exumi_jax.sim.synthetic import SyntheticConfig, generate_dataset
-from exumi_jax.training.config import PretrainConfig
-from exumi_jax.training.pretrain import run
-from exumi_jax.training.run_dir import (
-    NoUsableCheckpoint,
-    ResumeMismatch,
-    RunDirLocked,
-    check_resume,
-)
 
 ROOT = Path(__file__).resolve().parents[1]
 CACHE_OPTIONS = {
@@ -216,7 +212,7 @@ def test_check_resume_sorts_changes_into_refused_forced_and_noted():
     new["trainer"]["eval_every"] = 5
     new["model"]["fusion"]["remat"] = True  # memory only: allowed
     new["run_dir"] = "elsewhere"  # never compared
-    assert check_resume("R", 4, base, new) == (
+    assert check_resume("R", 4, base, new, RESUME_KEYS) == (
         "changed on resume: model.fusion.remat: false -> true, trainer.eval_every: 500 -> 5"
     )
     for key, msg in (
@@ -227,14 +223,14 @@ def test_check_resume_sorts_changes_into_refused_forced_and_noted():
         new2 = json.loads(json.dumps(base))
         new2[key[0]][key[1]] = 1
         with pytest.raises(ResumeMismatch, match=msg):
-            check_resume("R", 4, base, new2)
-        assert msg in check_resume("R", 4, base, new2, force=True)
+            check_resume("R", 4, base, new2, RESUME_KEYS)
+        assert msg in check_resume("R", 4, base, new2, RESUME_KEYS, force=True)
     new3 = json.loads(json.dumps(base))
     new3["ablation"]["use_action"] = False
     with pytest.raises(ResumeMismatch, match="ablation.use_action: true -> false"):
-        check_resume("R", 4, base, new3, force=True)
+        check_resume("R", 4, base, new3, RESUME_KEYS, force=True)
     with pytest.raises(ResumeMismatch, match='data_path: "/d/a.zarr" -> "/d/b.zarr"'):
-        check_resume("R", 4, {}, {}, False, "/d/a.zarr", "/d/b.zarr")
+        check_resume("R", 4, {}, {}, RESUME_KEYS, False, "/d/a.zarr", "/d/b.zarr")
 
 
 # ------------------------------------------------------------------------------------ checkpoints
@@ -343,7 +339,7 @@ def test_startup_reads_a_read_only_dataset_once_per_split(tmp_path, monkeypatch,
     import logging
 
     from exumi_jax.data import pipeline, stats
-    from exumi_jax.training import pretrain
+    from exumi_jax.pretraining import trainer as pretrain
 
     path = tmp_path / "ro.zarr"
     generate_dataset(

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from exumi_jax.data.session import ProcessConfig, SessionError, process_session
+from exumi_jax.data.raw.session import ProcessConfig, SessionError, process_session
 from exumi_jax.data.store import open_dataset
 from exumi_jax.sim.synthetic_session import SessionConfig, SessionTruth, make_session
 

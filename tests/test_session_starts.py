@@ -7,9 +7,9 @@ import shutil
 import numpy as np
 import pytest
 
-from exumi_jax.data.session import ProcessConfig, format_report, process_session
+from exumi_jax.data.raw.session import ProcessConfig, format_report, process_session
+from exumi_jax.data.raw.video_meta import mp4_creation_time, set_mp4_creation_time
 from exumi_jax.data.store import open_dataset
-from exumi_jax.data.video_meta import mp4_creation_time, set_mp4_creation_time
 from exumi_jax.sim.synthetic_session import SessionConfig, SessionTruth, make_session
 
 av = pytest.importorskip("av", reason="PyAV (dev extra) writes the timecode tracks")

@@ -10,16 +10,16 @@ import pytest
 from helpers import TINY_MODEL, sweep_worker_stand_in
 
 from exumi_jax.cli import ConfigError, to_dataclass
+from exumi_jax.pretraining.trainer import run
 from exumi_jax.sim.synthetic import SyntheticConfig, generate_dataset
-from exumi_jax.training.pretrain import run
-from exumi_jax.training.sweep import (
+from exumi_jax.studies.sweep import (
     SweepConfig,
     core_groups,
     last_eval,
     run_probes,
     run_sweep,
 )
-from exumi_jax.training.sweep_table import (
+from exumi_jax.studies.sweep_table import (
     summarize,
     table_markdown,
     write_probe_results,

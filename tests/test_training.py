@@ -18,13 +18,13 @@ from helpers import TINY_MODEL, notebook_outputs, run_notebook, tiny_train_data
 
 from exumi_jax.cli import to_dataclass
 from exumi_jax.data.pipeline import chunk_dataset
+from exumi_jax.engine.logger import MetricsLogger
+from exumi_jax.engine.step import ModelBinder
 from exumi_jax.models.tpp import TPP
-from exumi_jax.training import load_run
-from exumi_jax.training.config import PretrainConfig
-from exumi_jax.training.logger import MetricsLogger
-from exumi_jax.training.model import build_model, model_with_params
-from exumi_jax.training.pretrain import run
-from exumi_jax.training.step import ModelBinder
+from exumi_jax.pretraining import load_run
+from exumi_jax.pretraining.config import PretrainConfig
+from exumi_jax.pretraining.model import build_model, model_with_params
+from exumi_jax.pretraining.trainer import run
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -217,7 +217,7 @@ def test_resume_continues_exactly(data, eight_steps, tmp_path):
 def test_tpp_predictions_and_the_predictions_notebook(data, eight_steps, tmp_path):
     """``tpp_predictions`` reads the run's validation chunks and predicts them; the notebook
     (``notebooks/03_tpp_predictions.ipynb``) draws them (``pytest -k notebook`` runs it)."""
-    from exumi_jax.training.analysis import tpp_predictions
+    from exumi_jax.studies.analysis import tpp_predictions
 
     run_dir = eight_steps[0]
     p = tpp_predictions(run_dir, batches=1, batch_size=5)
@@ -260,7 +260,7 @@ def test_load_run_gives_the_trained_ema_model(data, eight_steps, tmp_path):
         load_run(tmp_path / "nothing")
     # the deployment artifact of this run's encoder (issue "deployment export") reproduces it
     from exumi_jax import deploy
-    from exumi_jax.training.export import export
+    from exumi_jax.export import export
 
     encoder = deploy.load(export(r, tmp_path / "enc", platforms=("cpu",)))
     assert isinstance(encoder, deploy.TactileEncoder)
@@ -341,8 +341,8 @@ def test_state_shapes_are_the_step_0_state_without_allocating_it():
     from jax.sharding import NamedSharding
     from jax.sharding import PartitionSpec as P
 
-    from exumi_jax.training.state import OptimConfig, make_optimizer, new_state, state_shapes
-    from exumi_jax.training.step import make_mesh
+    from exumi_jax.engine.state import OptimConfig, make_optimizer, new_state, state_shapes
+    from exumi_jax.engine.step import make_mesh
 
     params = {"w": jnp.ones((7, 5)), "vae": {"k": jnp.ones((3,), jnp.bfloat16)}}
     tx = make_optimizer(OptimConfig(adam_mu_dtype="bfloat16"), params)
@@ -361,7 +361,7 @@ def test_adam_with_the_stored_first_moment_matches_optax():
     import jax.numpy as jnp
     import optax
 
-    from exumi_jax.training.state import scale_by_adam_stored_mu
+    from exumi_jax.engine.state import scale_by_adam_stored_mu
 
     rng = np.random.default_rng(3)
     params = {"w": jnp.asarray(rng.normal(size=(7, 5)), jnp.float32), "b": jnp.zeros((3,))}
@@ -390,8 +390,8 @@ def test_adam_first_moment_in_bfloat16_and_host_memory_helpers():
     import jax.numpy as jnp
     import optax
 
-    from exumi_jax.training.memory import release_host_memory, rss_gb
-    from exumi_jax.training.state import OptimConfig, make_optimizer
+    from exumi_jax.engine.memory import release_host_memory, rss_gb
+    from exumi_jax.engine.state import OptimConfig, make_optimizer
 
     params = {"w": jnp.ones((3, 5)), "vae": {"k": jnp.ones((2,))}}
     tx = make_optimizer(OptimConfig(adam_mu_dtype="bfloat16", warmup_steps=1), params)

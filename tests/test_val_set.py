@@ -10,8 +10,8 @@ from exumi_jax.cli import ConfigError, to_dataclass
 from exumi_jax.data.chunks import ChunkConfig, ChunkIndex, spread_order
 from exumi_jax.data.pipeline import ChunkSource, PipelineConfig
 from exumi_jax.data.store import open_dataset
+from exumi_jax.pretraining.config import PretrainConfig
 from exumi_jax.sim.synthetic import SyntheticConfig, generate_dataset
-from exumi_jax.training.config import PretrainConfig
 
 STRIDE = 3
 CFG = dict(tactile_stride=STRIDE, val_every=4, val_chunks=10)

@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 import pytest
 
-from exumi_jax.data.video_meta import (
+from exumi_jax.data.raw.video_meta import (
     NoStartTime,
     Timecode,
     VideoError,

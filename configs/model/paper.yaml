@@ -5,8 +5,8 @@
 # their backward pass out so that its order is fixed by data dependencies (models/layers.py)
 # per step: the pixel loss on 1 random future frame and the VAE's own loss on 1 history frame
 # (every frame is covered over steps); the full-resolution VAE decoder dominates the step
-# with ~8 GB of RAM free, model.vae.remat=false is ~8 % faster (3.48 instead of 1.55 GB of XLA
-# temporaries; benchmarks/step_interleaved.py, README "Benchmarks")
+# with a few GB of RAM free, model.vae.remat=false is faster for more XLA temporaries
+# (benchmarks/step_interleaved.py; docs/results/train_step.md)
 name: paper
 resolution: 224
 rgb_resolution: 224

@@ -1,5 +1,5 @@
 # A smoke test: 20 steps of batch 4, one validation batch per eval. Only what differs from the
-# schema (exumi_jax/training/config.py::TrainerConfig) is here.
+# schema (exumi_jax/engine/config.py::TrainerConfig) is here.
 max_steps: 20
 batch_size: 4
 eval_every: 10

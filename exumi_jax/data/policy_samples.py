@@ -45,12 +45,13 @@ from exumi_jax.data.chunks import split_episodes
 from exumi_jax.data.pipeline import process_shard
 from exumi_jax.data.stats import ActionNormalizer
 from exumi_jax.data.store import open_dataset
+from exumi_jax.geometry import pose_mats
 
 __all__ = [
     "PolicyDataConfig",
     "PolicySource",
     "observation",
-    "pose_mats",
+    "pose_mats",  # re-exported from exumi_jax.geometry
     "relative_actions",
     "proprio",
 ]
@@ -83,12 +84,6 @@ class PolicyDataConfig:
             )
         if not self.width_change_m > 0:
             raise ValueError(f"policy data width_change_m must be > 0 m, got {self.width_change_m}")
-
-
-def pose_mats(pos: np.ndarray, rotvec: np.ndarray) -> np.ndarray:
-    """``pos (N, 3)`` m + axis-angle ``(N, 3)`` -> homogeneous ``(N, 4, 4)``."""
-    quat = geometry.rotvec_to_quat(np.asarray(rotvec, np.float64))
-    return geometry.pose_to_mat(np.asarray(pos, np.float64), quat)
 
 
 def _pose10(rel: np.ndarray, width: np.ndarray) -> np.ndarray:

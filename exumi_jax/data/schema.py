@@ -29,6 +29,18 @@ class KeySpec:
     dtype: np.dtype
     meaning: str
 
+    def matches(self, frame_shape: tuple[int, ...], dtype: np.dtype) -> bool:
+        """A stored array's per-frame shape and dtype fit this key (any float dtype fits a
+        float key: UMI writes some floats as float64)."""
+        same_kind = dtype == self.dtype or (
+            np.issubdtype(dtype, np.floating) and np.issubdtype(self.dtype, np.floating)
+        )
+        return (
+            same_kind
+            and len(frame_shape) == len(self.frame_shape)
+            and all(s is None or s == d for s, d in zip(self.frame_shape, frame_shape, strict=True))
+        )
+
 
 EPISODE_KEYS: dict[str, KeySpec] = {
     "camera0_rgb": KeySpec((None, None, 3), np.dtype(np.uint8), "wrist camera frame, RGB"),

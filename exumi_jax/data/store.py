@@ -32,7 +32,6 @@ code wrote (a marker in its attributes) is ever replaced.
 
 from __future__ import annotations
 
-import itertools
 import json
 import logging
 import os
@@ -55,6 +54,7 @@ from exumi_jax.data.zarr_backend import (
     default_compressor,
     describe_error,
     directory_store,
+    missing_chunks,
     open_zarr_store,
 )
 
@@ -73,19 +73,6 @@ __all__ = [
 log = logging.getLogger(__name__)
 
 LOWDIM_CHUNK = 4096
-
-
-def _matches(spec: Any, arr: zarr.Array) -> bool:
-    """Per-frame shape and dtype of a stored schema key (UMI writes some floats as float64)."""
-    shape = arr.shape[1:]
-    same_kind = arr.dtype == spec.dtype or (
-        np.issubdtype(arr.dtype, np.floating) and np.issubdtype(spec.dtype, np.floating)
-    )
-    return (
-        same_kind
-        and len(shape) == len(spec.frame_shape)
-        and all(s is None or s == d for s, d in zip(spec.frame_shape, shape, strict=True))
-    )
 
 
 def _jsonable(value: Any) -> Any:
@@ -137,7 +124,7 @@ class DatasetStore:
                     f"commits {committed}: the store is truncated"
                 )
             spec = EPISODE_KEYS.get(key)
-            if spec is not None and not _matches(spec, arr):
+            if spec is not None and not spec.matches(arr.shape[1:], arr.dtype):
                 raise StoreError(
                     f"{path}: data/{key} is {arr.dtype}{list(arr.shape[1:])} per frame; the "
                     f"schema wants {spec.dtype}{['*' if d is None else d for d in spec.frame_shape]}"
@@ -148,17 +135,7 @@ class DatasetStore:
 
     def _check_chunks(self, key: str, arr: zarr.Array, committed: int) -> None:
         """Every chunk holding a committed frame of ``arr`` exists in the store."""
-        if committed == 0:
-            return
-        grid = [range(-(-committed // arr.chunks[0]))] + [
-            range(-(-s // c)) for s, c in zip(arr.shape[1:], arr.chunks[1:], strict=True)
-        ]
-        expected = (arr._chunk_key(c) for c in itertools.product(*grid))
-        if getattr(arr, "_dimension_separator", ".") == "/":  # nested keys: ask per chunk
-            missing = [k for k in expected if k not in self._store]
-        else:
-            present = {f"{arr.path}/{name}" for name in self._store.listdir(arr.path)}
-            missing = [k for k in expected if k not in present]
+        missing = missing_chunks(self._store, arr, committed)
         if missing:
             first = missing[0].rpartition("/")[2]
             frame = int(first.split(".")[0]) * arr.chunks[0]

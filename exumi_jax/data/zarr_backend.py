@@ -8,6 +8,7 @@ other ``imagecodecs`` codecs that UMI datasets use are registered on import.
 
 from __future__ import annotations
 
+import itertools
 from pathlib import Path
 from typing import Any
 
@@ -15,6 +16,7 @@ import numcodecs
 import zarr
 
 __all__ = [
+    "missing_chunks",
     "StoreError",
     "MissingChunkError",
     "NonFiniteValueError",
@@ -112,3 +114,18 @@ def describe_error(err: BaseException) -> str:
             pass
     text = str(err).strip().splitlines()
     return f"{type(err).__name__}: {text[0] if text else ''}".rstrip(": ")
+
+
+def missing_chunks(store: Any, arr: zarr.Array, frames: int) -> list[str]:
+    """The store keys of the chunks holding frames ``[0, frames)`` of ``arr`` that the store
+    lacks (zarr itself would read them as zeros), in chunk order."""
+    if frames == 0:
+        return []
+    grid = [range(-(-frames // arr.chunks[0]))] + [
+        range(-(-s // c)) for s, c in zip(arr.shape[1:], arr.chunks[1:], strict=True)
+    ]
+    expected = (arr._chunk_key(c) for c in itertools.product(*grid))
+    if getattr(arr, "_dimension_separator", ".") == "/":  # nested keys: ask per chunk
+        return [k for k in expected if k not in store]
+    present = {f"{arr.path}/{name}" for name in store.listdir(arr.path)}
+    return [k for k in expected if k not in present]

@@ -52,10 +52,8 @@ class FusionConfig:
     # each future query starts from the encoder's output at the same patch of the current frame
     # plus the mean of the action outputs and, per future frame, a projection of all of them in
     # order (each narrowed to action_skip_dim values): without it the queries reach the actions
-    # only through attention diluted over every history token (on a disc the actions move, the
-    # decoder output changed by 1 % when the actions were shuffled). The mean alone loses the
-    # order: on play data a pixel probe on the condition did not use the actions in 200 steps;
-    # the ordered part alone did not learn the disc in 300 (issue #13)
+    # only through attention diluted over every history token, and barely react to shuffled
+    # actions. The mean keeps a short path; the ordered part keeps the actions' order
     query_skip: bool = True
     action_skip_dim: int = 16
 
@@ -178,7 +176,7 @@ class FusionTransformer(nnx.Module):
         q = q.reshape(b, tf * self.n, -1) + self.type_emb[...][3]
         x = jnp.concatenate([enc, q], axis=1)
         # only the queries' outputs are used: the last layer computes no others (the encoder
-        # tokens' queries, attention outputs and MLP there: 1.3 % of the paper step's FLOPs)
+        # tokens' queries, attention outputs and MLP there)
         return self.out_norm(self.decoder(x, tail=q.shape[1]))
 
     def pooled(self, enc: jax.Array, history_tokens: int) -> jax.Array:

@@ -31,9 +31,9 @@ class BlockStack(nnx.Module):
     ``jax.lax.scan``: ``x = block_i(x, *args)``.
 
     With ``remat`` each block's activations are recomputed in the backward pass, keeping only
-    the ``(B, L, D)`` carry per block, inside a rolled scan (paper size: 10.3 -> 3.4 GB of
-    temporaries), its backward pass written out (:func:`_scan_remat_tied`). Without ``remat``
-    the scan is unrolled (~10 % faster on CPU). ``save_dots`` (with ``remat``) keeps the
+    the ``(B, L, D)`` carry per block, inside a rolled scan (a fraction of the temporaries),
+    its backward pass written out (:func:`_scan_remat_tied`). Without ``remat`` the scan is
+    unrolled (faster on CPU). ``save_dots`` (with ``remat``) keeps the
     outputs of the matmuls that have no batch dimension (the projections and MLPs, not
     attention's per-head products) and recomputes only the rest: most of the recomputed FLOPs,
     for ``(B, L, 7.5 D)`` floats per block of a transformer (a ``jax.checkpoint`` policy, so
@@ -72,7 +72,7 @@ class BlockStack(nnx.Module):
         if self.remat:
             body, last = jax.checkpoint(body, policy=policy), jax.checkpoint(last, policy=policy)
         full = self.depth if tail is None else self.depth - 1
-        # unrolled without remat: ~10 % faster on CPU than a rolled loop, same parameters
+        # unrolled without remat: faster on CPU than a rolled loop, same parameters
         unroll = 1 if self.remat else max(full, 1)
         head = state if tail is None else jax.tree.map(lambda p: p[:-1], state)
         x, _ = jax.lax.scan(body, x, head, unroll=unroll)
@@ -91,9 +91,8 @@ def _scan_remat_tied(graphdef: nnx.GraphDef, state: Any, x: jax.Array, args: tup
     Under ``jax.grad`` of a plain checkpointed scan the accumulators start from a zero
     ``broadcast`` that XLA shares between stacks of the same shapes (the fusion encoder and
     decoder): it was materialised when the decoder's backward pass began and held through it
-    for the encoder's (paper: 0.34 GB of zeros). Here the start value is ``0 * sum(dy)``
-    (paper step temporaries 1.76 -> 1.54 GB, after :func:`scan_frames`' change). Same values
-    and gradients as the checkpointed scan.
+    for the encoder's. Here the start value is ``0 * sum(dy)``, which XLA cannot share or
+    hoist. Same values and gradients as the checkpointed scan.
     """
     depth = jax.tree.leaves(state)[0].shape[0]
     full = depth if tail is None else depth - 1  # blocks inside the loop
@@ -180,10 +179,9 @@ def scan_frames(module: nnx.Module, fn: Callable[[nnx.Module, jax.Array], Any],
     full-resolution activations and their gradients alive across it (the pixel residual's
     ``D(z_current)``, whose input gradient nobody uses, had no order at all), recomputed
     history frames side by side, and merged each history frame's recomputed first convolution
-    with the forward one, keeping all four alive for the whole step: step temporaries 2.32 ->
-    1.76 GB with this alone (``benchmarks/xla_memory.py``). Not a ``lax.scan`` over
-    frames: on XLA:CPU a convolution's weight gradient inside a loop body is ~100x slower
-    (measured: 274 s instead of 3.6 s for the paper VAE encoder on 2 frames).
+    with the forward one, keeping all four alive for the whole step (``benchmarks/xla_memory.py``
+    shows the temporaries). Not a ``lax.scan`` over frames: on XLA:CPU a convolution's weight
+    gradient inside a loop body is orders of magnitude slower.
     """
     if not remat:
         b, t = frames.shape[:2]
@@ -290,10 +288,10 @@ def heads_first_attention(
     ``nnx.MultiHeadAttention`` (same result as flax's ``dot_product_attention``).
 
     The heads are moved in front before the two matmuls, so that XLA:CPU sees plain batched
-    GEMMs over ``(L, Dh)`` rows: under the project's XLA flags 1.7x faster forward + backward
-    than flax's ``bqhd,bkhd->bhqk`` einsum at the paper's 1,591 decoder tokens
-    (``benchmarks/xla_cpu_kernels.py``). Taking the queries in chunks was also measured: faster
-    alone (326 vs 381 ms), no different inside the model's checkpointed layer scan.
+    GEMMs over ``(L, Dh)`` rows: under the project's XLA flags faster forward + backward than
+    flax's ``bqhd,bkhd->bhqk`` einsum at the paper's decoder length
+    (``benchmarks/xla_cpu_kernels.py``). Queries in chunks are no faster inside the model's
+    checkpointed layer scan.
     """
     if dropout_rate > 0.0 and not deterministic:
         raise NotImplementedError("attention dropout is not used by these models")

@@ -13,12 +13,12 @@ What the diffusion head generates (``target``, default ``"delta"``): the 4 futur
 (``normalize_target``: LDM's latent scaling, tracked as a statistic because the VAE trains
 jointly). A prediction is decoded as the current frame plus ``D(z_c + delta) - D(z_c)``
 (``pixel_residual``): a zero change is exactly persistence, and the VAE's reconstruction error
-cancels instead of putting a floor under every prediction (issue #13's diagnosis: with absolute
-latents a jointly trained VAE reconstructed the *true* future worse than persistence). Without
+cancels instead of putting a floor under every prediction (with absolute latents a jointly
+trained VAE can reconstruct the *true* future worse than persistence). Without
 history (the ``no_history`` ablation) there is no current frame: the absolute latents are the
 target.
 
-Losses (weights in :class:`TPPConfig`):
+Losses (weights in :class:`~exumi_jax.models.tpp_config.TPPConfig`):
   - ``diffusion``: MSE of the head's v (default) or epsilon output on the (scaled) future
     target tokens at a random noise level;
   - ``recon``: pixel MSE between decoded predictions and the true future frames. The prediction
@@ -36,8 +36,6 @@ Losses (weights in :class:`TPPConfig`):
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-
 import jax
 import jax.numpy as jnp
 from einops import rearrange
@@ -52,86 +50,20 @@ from exumi_jax.batch import (
     TPP_KEYS,
 )
 from exumi_jax.models import prng
-from exumi_jax.models.diffusion import CosineSchedule, DenoiserMLP, DiffusionConfig, ddim_sample
-from exumi_jax.models.fusion import FusionConfig, FusionTransformer
+from exumi_jax.models.diffusion import CosineSchedule, DenoiserMLP, ddim_sample
+from exumi_jax.models.fusion import FusionTransformer
 from exumi_jax.models.layers import scan_frames
 from exumi_jax.models.prng import conv_kernel_init
-from exumi_jax.models.vae import VAE, VAEConfig, kl_divergence
+from exumi_jax.models.tpp_config import TPPConfig
+from exumi_jax.models.vae import VAE, kl_divergence
 
-__all__ = ["TPPArchitecture", "TPPConfig", "TPP", "RGBEncoder", "TargetStats"]
-
-
-@dataclass
-class TPPArchitecture:
-    """Shapes and loss weights: what ``configs/model/*.yaml`` sets (its Hydra schema,
-    ``training.config.ModelConfig``, adds only a name and a VAE weights file)."""
-
-    resolution: int = 64
-    rgb_resolution: int = 64
-    vae: VAEConfig = field(default_factory=VAEConfig)
-    fusion: FusionConfig = field(default_factory=FusionConfig)
-    diffusion: DiffusionConfig = field(default_factory=DiffusionConfig)
-    rgb_width: int = 32
-    diffusion_weight: float = 1.0
-    # the pixel MSE of the one-step estimate is ~1e-3 where the v loss is ~1. On the disc
-    # (benchmarks/tpp_disc.py, 150 steps) weight 1 ties with persistence and 1000 reaches 0.54x;
-    # on the play data (model=tiny, 32 px, 1,000 steps) weight 1 reaches 0.79x and 1000 stays at
-    # 1.00x after 750 steps. The play data decides (issue #13)
-    recon_weight: float = 1.0
-    vae_recon_weight: float = 1.0
-    kl_weight: float = 1e-4
-    x0_clip: float = 6.0
-    vae_recon_frames: int = 2  # history frames per sample the VAE reconstructs per step; 0 = all 4
-    recon_frames: int = 0  # future frames per sample in the pixel loss per step; 0 = all 4
-    # what the diffusion head generates (see the module docstring): "delta" = the future latents
-    # minus the current frame's latent, "absolute" = the future latents themselves
-    target: str = "delta"
-    # decoded prediction = current frame + D(z_c + delta) - D(z_c), so that a zero delta is
-    # exactly persistence whatever the VAE's reconstruction error (needs target "delta")
-    pixel_residual: bool = True
-    # divide the target by a running RMS of itself (LDM's latent scaling, tracked because the
-    # VAE trains jointly): the noise schedule then sees unit-scale data
-    normalize_target: bool = True
-    target_rms_momentum: float = 0.99
-    # train only the VAE (its reconstruction and KL) for this many steps before the joint
-    # phase. Measured on 32 px play data (model=tiny, recon_weight 1000, 1,000 steps in all):
-    # 300 warm-up steps gave 0.957x persistence, none 0.931x, so it is off (issue #13)
-    vae_warmup_steps: int = 0
-
-    def __post_init__(self) -> None:
-        f = self.vae.downsample * self.fusion.patch_size
-        if self.resolution % f:
-            raise ValueError(
-                f"resolution {self.resolution} must be divisible by VAE downsample x patch = {f}"
-            )
-        if self.target not in ("delta", "absolute"):
-            raise ValueError(f"target must be 'delta' or 'absolute', got {self.target!r}")
-        if self.pixel_residual and self.target != "delta":
-            raise ValueError("pixel_residual needs target 'delta'")
-        if self.vae_warmup_steps < 0:
-            raise ValueError(f"vae_warmup_steps must be >= 0, got {self.vae_warmup_steps}")
-        if not 0.0 <= self.target_rms_momentum < 1.0:
-            raise ValueError(
-                f"target_rms_momentum must be in [0, 1), got {self.target_rms_momentum}"
-            )
-
-
-@dataclass
-class TPPConfig(TPPArchitecture):
-    """The architecture plus the action count, the ablation switches and whether the VAE
-    trains."""
-
-    num_actions: int = 22
-    use_history: bool = True
-    use_action: bool = True
-    use_rgb: bool = True
-    train_vae: bool = True
+__all__ = ["TPP", "RGBEncoder", "TargetStats"]
 
 
 class TargetStats(nnx.Module):
     """Running statistics of the diffusion target, kept with the parameters (saved, EMA'd) under
     the name ``running``: the optimizer leaves them alone and the train step sets each from the
-    loss's ``running/<name>`` metric (see ``training.state``). A bias-corrected EMA of the
+    loss's ``running/<name>`` metric (see ``engine.state``). A bias-corrected EMA of the
     target's mean square (Adam-style: ``sq / weight``)."""
 
     def __init__(self):

@@ -41,8 +41,7 @@ class VAEConfig:
 # every feature map has zero spatial mean after the norm, so the decoder's last conv fixes each
 # output channel's image mean at its bias (up to zero-padding border effects): a tiny or small
 # VAE could not darken a whole pad, and a latent change decoded through it barely moved the
-# image mean (random init: std of a channel's image mean over random latents 0.002 with 1
-# channel per group, 0.02 with 4). LDM's VAE has 32 groups of >= 4 channels (issue #13)
+# image mean. LDM's VAE has 32 groups of >= 4 channels
 MIN_GROUP_CHANNELS = 4
 
 

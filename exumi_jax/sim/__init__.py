@@ -1,1 +1,1 @@
-"""Simulated worlds for checks and tasks (issue #12 moves the synthetic play world here)."""
+"""Simulated worlds: the synthetic play world, the closed-loop tactile tasks, the disc check."""

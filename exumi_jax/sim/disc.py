@@ -1,6 +1,6 @@
 """A toy tactile world whose future is a deterministic function of the history and the actions:
 a disc pressed into the pad by the actions. It is the smallest check that a predictor learns
-from its inputs at all (issue #13): persistence cannot follow the pressure, a model that reads
+from its inputs at all: persistence cannot follow the pressure, a model that reads
 the actions can, and shuffling the actions across the batch breaks it.
 
 Batches follow the pretraining contract (``data.pipeline``; images in [0, 1]):

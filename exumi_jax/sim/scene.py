@@ -15,7 +15,12 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-__all__ = ["OBJECT_KINDS", "SceneObject", "sample_object", "WristCamera", "CAMERA_IN_TCP"]
+from exumi_jax.sim.sensor_model import Contact
+
+__all__ = [
+    "OBJECT_KINDS", "SceneObject", "sample_object", "WristCamera", "CAMERA_IN_TCP", "tcp_rotation",
+    "pad_contact",
+]  # fmt: skip
 
 OBJECT_KINDS = ("sphere", "cylinder", "box_edge", "soft_ball", "fabric")
 CAMERA_IN_TCP = np.array([0.0, -0.080, -0.10365])
@@ -308,3 +313,51 @@ class WristCamera:
 def object_rotation(obj: SceneObject) -> np.ndarray:
     """World rotation ``(3, 3)`` of a resting object (its yaw about z)."""
     return _rot_z(obj.yaw)
+
+
+def tcp_rotation(yaw: float, tilt: float) -> np.ndarray:
+    """World rotation of a top-down TCP: approach (z) down, rotated by ``yaw`` about the world
+    z axis and tilted by ``tilt`` about its own closing axis (x)."""
+    c, s = np.cos(yaw), np.sin(yaw)
+    rz = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
+    down = np.array([[1.0, 0, 0], [0, -1.0, 0], [0, 0, -1.0]])
+    ct, st = np.cos(tilt), np.sin(tilt)
+    rx = np.array([[1.0, 0, 0], [0, ct, -st], [0, st, ct]])
+    return rz @ down @ rx
+
+
+def pad_contact(
+    obj: SceneObject,
+    depth_m: float,
+    r: np.ndarray,
+    side: int,
+    load: np.ndarray,
+    torque: float = 0.0,
+    rel_angle: float = 0.0,
+) -> Contact | None:
+    """The :class:`Contact` ``obj`` makes on one pad, or None when it does not touch it.
+
+    Args:
+      depth_m: how far the object's surface reaches past the undeformed pad, m (<= 0: none).
+      r: ``(3,)`` object centre in the TCP frame, m.
+      side: +1 for the left pad (image u = TCP z), -1 for the mirrored right pad.
+      load: ``(3,)`` tangential load the object puts on this pad, TCP frame, N.
+      torque: about the pad normal, N mm. rel_angle: extra in-plane rotation, rad.
+    """
+    if depth_m <= 0:
+        return None
+    gel_mm = depth_m * 1e3 * (1.0 - obj.compliance)
+    angle = obj.sensor_angle + rel_angle
+    if side < 0:
+        angle = np.pi - angle
+    return Contact(
+        shape=obj.kind,
+        center_mm=(side * r[2] * 1e3, r[1] * 1e3),
+        penetration_mm=float(min(gel_mm, 2.0)),
+        radius_mm=obj.radius_mm,
+        angle_rad=float(angle),
+        compliance=obj.compliance,
+        tangential_n=(float(side * load[2]), float(load[1])),
+        torque_nmm=float(torque),
+        texture_period_mm=obj.texture_period_mm,
+    )

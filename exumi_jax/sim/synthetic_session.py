@@ -24,12 +24,12 @@ import numpy as np
 
 from exumi_jax import geometry
 from exumi_jax.assets import SENSOR_LEFT
-from exumi_jax.data.video_meta import set_mp4_creation_time
+from exumi_jax.data.raw.video_meta import set_mp4_creation_time
 from exumi_jax.hw.as5600 import FULL_TURN, GripperCalibration
 from exumi_jax.hw.controller import ControllerTransform
 from exumi_jax.hw.streams import NpzChunkWriter, VideoChunkWriter
 from exumi_jax.sim.synthetic_sweep import (
-    SweepConfig,
+    ArucoSweepConfig,
     board_times,
     render_sweep_video,
     sweep_motion,
@@ -138,7 +138,7 @@ def make_session(root: str | Path, cfg: SessionConfig | None = None) -> SessionT
 
     # -- camera side: sweep + demo videos ---------------------------------------------------
     sweep_start = cfg.start + 1
-    sweep = SweepConfig(
+    sweep = ArucoSweepConfig(
         seconds=cfg.sweep_seconds, fps=cfg.fps, width=cfg.video_size[0], height=cfg.video_size[1],
         start=sweep_start, latency=cfg.latency, px_per_m=900.0, seed=cfg.seed,
     )  # fmt: skip

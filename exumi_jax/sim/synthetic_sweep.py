@@ -15,10 +15,10 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from exumi_jax.data.video_meta import set_mp4_creation_time
+from exumi_jax.data.raw.video_meta import set_mp4_creation_time
 
 __all__ = [
-    "SweepConfig",
+    "ArucoSweepConfig",
     "SweepTruth",
     "sweep_motion",
     "render_sweep",
@@ -28,7 +28,7 @@ __all__ = [
 
 
 @dataclass
-class SweepConfig:
+class ArucoSweepConfig:
     """Sweep video and AR stream. Times in s, sizes in px, motion in m."""
 
     seconds: float = 30.0
@@ -56,7 +56,7 @@ class SweepTruth:
     occluded: np.ndarray  # (F,) bool
 
 
-def sweep_motion(cfg: SweepConfig) -> Callable[[np.ndarray], np.ndarray]:
+def sweep_motion(cfg: ArucoSweepConfig) -> Callable[[np.ndarray], np.ndarray]:
     """``x(t)`` (m) of the gripper on the camera clock: a few incommensurate sines, so no
     shift of the signal looks like another (no periodic ambiguity)."""
     rng = np.random.default_rng(cfg.seed)
@@ -73,7 +73,7 @@ def sweep_motion(cfg: SweepConfig) -> Callable[[np.ndarray], np.ndarray]:
 
 
 def render_sweep_video(
-    path: str | os.PathLike, cfg: SweepConfig, x_of: Callable[[np.ndarray], np.ndarray]
+    path: str | os.PathLike, cfg: ArucoSweepConfig, x_of: Callable[[np.ndarray], np.ndarray]
 ) -> tuple[np.ndarray, np.ndarray]:
     """Write the sweep video (creation time ``cfg.start``); ``x_of(t)`` is the gripper's
     sideways position (m) at camera time t. Returns ``(frame_times, occluded)``."""
@@ -123,9 +123,9 @@ def board_times(
     return t[keep]
 
 
-def render_sweep(path: str | os.PathLike, cfg: SweepConfig | None = None) -> SweepTruth:
+def render_sweep(path: str | os.PathLike, cfg: ArucoSweepConfig | None = None) -> SweepTruth:
     """Write the sweep video at ``path`` and return its AR stream (board clock) with the truth."""
-    cfg = cfg or SweepConfig()
+    cfg = cfg or ArucoSweepConfig()
     rng = np.random.default_rng(cfg.seed + 2)
     x_of = sweep_motion(cfg)
     frame_times, occluded = render_sweep_video(path, cfg, x_of)

@@ -25,8 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from exumi_jax.sim.play import pad_contact, tcp_rotation
-from exumi_jax.sim.scene import PAD_HALF, SceneObject
+from exumi_jax.sim.scene import PAD_HALF, SceneObject, pad_contact, tcp_rotation
 from exumi_jax.sim.tasks.base import TaskEnv, encode_action
 
 __all__ = ["PullDrawer", "PullDrawerExpert", "LOADS"]

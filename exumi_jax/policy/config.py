@@ -1,0 +1,70 @@
+"""The policy's config: :class:`PolicyTrainConfig` (``configs/train_policy.yaml``), its trainer
+defaults and the resume keys of a policy run."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from exumi_jax.data.policy_samples import PolicyDataConfig
+from exumi_jax.engine.config import RunConfig, TrainerConfig, raise_problems
+from exumi_jax.engine.resume import ResumeKeys
+from exumi_jax.models.policy import PolicyConfig
+from exumi_jax.sim.tasks import TASKS, TaskConfig
+
+__all__ = ["PolicyTrainConfig", "policy_trainer", "TACTILE", "RESUME_KEYS"]
+
+# what a change of a key means when a policy run resumes (see engine/resume.py)
+RESUME_KEYS = ResumeKeys(
+    structural=("task", "tactile", "policy", "encoder_checkpoint", "trainer.train_vae"),
+    data=("policy_data", "demos", "max_demos", "env"),
+)
+
+TACTILE = ("none", "direct", "byol", "tpp")
+
+
+def policy_trainer() -> TrainerConfig:
+    """The policy's trainer defaults (schema of ``trainer.*`` in train_policy and policy_table)."""
+    return TrainerConfig(lr=3e-4, warmup_steps=100, max_steps=2000, weight_decay=1e-4,
+                         batch_size=32, eval_every=500, checkpoint_every=500, log_every=50,
+                         ema_decay=0.99, eval_batches=8)  # fmt: skip
+
+
+@dataclass
+class PolicyTrainConfig(RunConfig):
+    """``configs/train_policy.yaml``; see the module docstring. ``demos_episodes``: how many
+    demonstrations the entry point collects when ``demos`` does not exist (``env`` sets their
+    renderer);
+    ``max_demos``: train on the first N episodes of the store only (0 = all; the few-demos
+    setting). ``run_dir`` empty = ``runs/policy_<task>_<tactile>``."""
+
+    task: str = "???"
+    tactile: str = "none"
+    encoder_checkpoint: str = ""
+    demos: str = ""
+    demos_episodes: int = 150
+    max_demos: int = 0
+    env: TaskConfig = field(default_factory=TaskConfig)
+    policy: PolicyConfig = field(default_factory=PolicyConfig)
+    policy_data: PolicyDataConfig = field(default_factory=PolicyDataConfig)
+    trainer: TrainerConfig = field(default_factory=policy_trainer)
+
+    def __post_init__(self) -> None:
+        p = []
+        if self.task not in TASKS:
+            p.append(f"task must be one of {sorted(TASKS)}, got {self.task!r}")
+        if self.tactile not in TACTILE:
+            p.append(f"tactile must be one of {TACTILE}, got {self.tactile!r}")
+        if (self.tactile in ("tpp", "byol")) != bool(self.encoder_checkpoint):
+            p.append(
+                "tactile=tpp|byol needs encoder_checkpoint=RUN_DIR (a pretraining run) and the "
+                f"others take none; got tactile={self.tactile!r}, "
+                f"encoder_checkpoint={self.encoder_checkpoint!r}"
+            )
+        if self.policy.tactile != "none":
+            p.append("policy.tactile is set from tactile=...; leave it at none")
+        if self.max_demos < 0 or self.demos_episodes < 1:
+            p.append("max_demos must be >= 0 and demos_episodes >= 1")
+        p += self.run_problems()
+        raise_problems(p)
+        self.demos = self.demos or f"data/demos_{self.task}.zarr"
+        self.run_dir = self.run_dir or f"runs/policy_{self.task}_{self.tactile}"

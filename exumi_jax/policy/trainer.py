@@ -1,0 +1,231 @@
+"""Diffusion-policy training on a task's demonstrations, through the one training loop.
+
+    run(PolicyTrainConfig(task="peg_in_hole", tactile="tpp", encoder_checkpoint=RUN_DIR))
+
+``tactile``: ``none`` (vision + proprioception), ``direct`` (a tactile CNN trained end to end),
+``tpp`` / ``byol`` (the frozen encoder of a pretraining run, ``encoder_checkpoint``, through
+:func:`~exumi_jax.pretraining.model.load_run` and its ``encode_tactile``; its parameters are outside
+the optimizer). The demonstrations (``demos``; empty = ``data/demos_<task>.zarr``; the entry
+point collects them with the scripted expert when missing) fix the renderer's resolutions, and so the policy's
+image size; an encoder of another tactile resolution is refused.
+
+Every checkpoint records the config, the demonstration store, the action and proprioception
+statistics, the task's environment config and the encoder's own pretraining config (so
+:func:`load_policy` rebuilds the model without the encoder's run dir). Eval rows:
+``val/loss`` (the DDPM loss on the validation episodes, fixed keys), ``val/action_mse`` (DDIM
+chunks vs the demonstrated ones, normalized units) beside ``val/action_mse_mean_chunk`` (the
+train split's mean chunk: the no-learning baseline).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import nnx
+
+from exumi_jax.batch import ACTION
+from exumi_jax.cli import to_dataclass
+from exumi_jax.data.policy_samples import PolicySource
+from exumi_jax.data.stats import ActionNormalizer
+from exumi_jax.engine import loop
+from exumi_jax.engine.config import TrainerConfig
+from exumi_jax.engine.distributed import (
+    host_value,
+    local_rows,
+    process_batch_size,
+    sum_over_processes,
+)
+from exumi_jax.engine.step import ModelBinder
+from exumi_jax.models.policy import DiffusionPolicy, PolicyConfig
+from exumi_jax.policy.config import RESUME_KEYS, PolicyTrainConfig
+from exumi_jax.pretraining.config import PretrainConfig
+from exumi_jax.pretraining.model import build_model, checkpoint_step, load_run, restore_ema
+from exumi_jax.sim.tasks import TaskConfig
+
+__all__ = ["run", "load_policy", "LoadedPolicy"]
+
+
+# ------------------------------------------------------------------------------ the model
+def _encoder(run_dir: str, method: str, resolution: int) -> tuple[nnx.Module, dict, int]:
+    """``(frozen encoder, its pretraining config, its checkpoint step)`` of a pretraining run."""
+    model, _, cfg = load_run(run_dir)
+    if cfg.method != method:
+        raise ValueError(f"tactile={method} but {run_dir} is a method={cfg.method} run")
+    if cfg.model.resolution != resolution:
+        raise ValueError(
+            f"{run_dir} encodes {cfg.model.resolution} px tactile frames, the demonstrations "
+            f"have {resolution} px: collect them with env.tactile_resolution={cfg.model.resolution}"
+        )
+    return model, loop.jsonable(asdict(cfg)), checkpoint_step(run_dir)
+
+
+def _feature_dim(encoder: nnx.Module, resolution: int) -> int:
+    x = jax.ShapeDtypeStruct((1, 4, resolution, resolution, 3), jnp.float32)
+    return int(jax.eval_shape(lambda h: encoder.encode_tactile(h), x).shape[-1])
+
+
+def policy_config(cfg: PolicyTrainConfig, image_size: int, tactile_dim: int) -> PolicyConfig:
+    mode = {"none": "none", "direct": "direct"}.get(cfg.tactile, "frozen")
+    return replace(cfg.policy, image_size=image_size, tactile=mode,
+                   tactile_dim=tactile_dim if mode == "frozen" else 0)  # fmt: skip
+
+
+def build_policy(pcfg: PolicyConfig, encoder: nnx.Module | None, seed: int) -> DiffusionPolicy:
+    return DiffusionPolicy(pcfg, encoder, rngs=nnx.Rngs(seed))
+
+
+# ------------------------------------------------------------------------------ evaluation
+def _evaluator(bind: ModelBinder, mean_chunk: np.ndarray):
+    @jax.jit
+    def stats(params, batch, key):
+        model = bind(params)
+        k1, k2 = jax.random.split(key)
+        loss, _ = model.loss(batch, k1)
+        pred = model.predict_action(batch, k2, temperature=0.0)
+        err = jnp.mean(jnp.square(pred - batch[ACTION]), axis=(1, 2))
+        base = jnp.mean(jnp.square(mean_chunk[None] - batch[ACTION]), axis=(1, 2))
+        return loss, err, base
+
+    def evaluate(params, batches, key, max_batches):
+        # sums over this process's valid rows, added up over the processes
+        tot = {"val/loss": 0.0, "val/action_mse": 0.0, "val/action_mse_mean_chunk": 0.0}
+        n = 0.0
+        for b, (host, batch) in enumerate(batches):
+            if max_batches is not None and b >= max_batches:
+                break
+            loss, err, base = stats(params, batch, jax.random.fold_in(key, b))
+            valid = np.asarray(host["valid"], bool)
+            tot["val/loss"] += float(host_value(loss)) * valid.sum()
+            tot["val/action_mse"] += float(local_rows(err)[valid].sum())
+            tot["val/action_mse_mean_chunk"] += float(local_rows(base)[valid].sum())
+            n += int(valid.sum())
+        if jax.process_count() > 1:
+            tot, n = sum_over_processes((tot, n))
+        return {k: float(v) / max(float(n), 1.0) for k, v in tot.items()}, None
+
+    return evaluate
+
+
+# ------------------------------------------------------------------------------ the job
+def _demos(cfg: PolicyTrainConfig) -> Path:
+    path = Path(cfg.demos)
+    if not path.exists():  # the trainer makes no data: the entry point collects it
+        raise FileNotFoundError(
+            f"demos {path} not found: collect them with python -m experiments.collect_demos "
+            f"task={cfg.task} out={path}"
+        )
+    return path.resolve()
+
+
+def run(
+    cfg: PolicyTrainConfig, progress: bool = True, stop_at: int | None = None,
+    return_state: bool = False,
+) -> dict[str, Any]:  # fmt: skip
+    """Train (or resume) a policy; see :func:`exumi_jax.engine.loop.train`."""
+    demos = _demos(cfg)
+    source = PolicySource(demos, cfg.policy_data, cfg.trainer.seed, max_episodes=cfg.max_demos)
+    attrs = source.attrs
+    if attrs.get("task") != cfg.task:
+        raise ValueError(f"{demos} holds demonstrations of {attrs.get('task')!r}, not {cfg.task!r}")
+    env_cfg = TaskConfig(**attrs["task_config"])
+    encoder, encoder_cfg, encoder_step = None, None, None
+    tactile_dim = 0
+    if cfg.tactile in ("tpp", "byol"):
+        encoder, encoder_cfg, encoder_step = _encoder(
+            cfg.encoder_checkpoint, cfg.tactile, env_cfg.tactile_resolution
+        )
+        tactile_dim = _feature_dim(encoder, env_cfg.tactile_resolution)
+    pcfg = policy_config(cfg, env_cfg.rgb_resolution, tactile_dim)
+    info = source.info("train")
+    print(
+        f"{demos}: {info['episodes']} train / {len(source.splits['val'])} val episodes, "
+        f"{info['samples_per_epoch']} train steps ({info['width_change_samples']} change the "
+        f"width, drawn {cfg.policy_data.width_change_weight:g}x as often); tactile={cfg.tactile}"
+    )
+
+    def make_data(n_dev: int) -> loop.Data:
+        tr = cfg.trainer
+        val = None
+        if source.has_split("val"):
+            val_bs = -(-min(tr.batch_size, 64) // n_dev) * n_dev  # global
+            val = source.loader("val", process_batch_size(val_bs))
+        return loop.Data(
+            path=str(demos),
+            # trainer.batch_size is the global batch: each process loads its share
+            loader=source.loader("train", process_batch_size(tr.batch_size), tr.num_workers),
+            val_loader=val,
+            meta={
+                "action_stats": info["action_stats"],
+                "proprio_stats": info["proprio_stats"],
+                "policy": asdict(pcfg),
+                "env": asdict(env_cfg),
+                "encoder": {
+                    "config": encoder_cfg,
+                    "run_dir": cfg.encoder_checkpoint,
+                    "step": encoder_step,
+                },
+            },  # fmt: skip
+            out={"train_episodes": info["episodes"]},
+        )
+
+    job = loop.Job(
+        label=f"policy {cfg.task} {cfg.tactile}",
+        run_dir=Path(cfg.run_dir),
+        trainer=cfg.trainer,
+        config=loop.jsonable(asdict(cfg)),
+        resume=cfg.resume,
+        wandb=cfg.wandb,
+        make_data=make_data,
+        make_model=lambda: build_policy(pcfg, encoder, cfg.trainer.seed),
+        make_evaluator=lambda bind: _evaluator(bind, jnp.asarray(source.mean_chunk)),
+        resume_keys=RESUME_KEYS,
+        distributed=cfg.distributed,
+    )
+    return loop.train(job, progress, stop_at, return_state)
+
+
+# ------------------------------------------------------------------------------ loading
+@dataclass
+class LoadedPolicy:
+    """A trained policy: the model (EMA weights), its statistics and the task it was trained
+    on, with the environment config of its demonstrations."""
+
+    model: DiffusionPolicy
+    action_stats: ActionNormalizer
+    proprio_stats: ActionNormalizer
+    task: str
+    env: TaskConfig
+    config: dict
+    step: int
+
+
+def load_policy(run_dir: str | Path, step: int | None = None) -> LoadedPolicy:
+    """The policy of a ``train_policy`` run at ``step`` (None = its newest checkpoint)."""
+
+    def build(meta: dict):
+        if "proprio_stats" not in meta:
+            raise ValueError(f"{run_dir} is not a policy run (no proprio statistics)")
+        pcfg = to_dataclass(meta["policy"], PolicyConfig)
+        encoder = None
+        if pcfg.tactile == "frozen":  # its structure; the weights come with the policy's
+            encoder = build_model(to_dataclass(meta["encoder"]["config"], PretrainConfig),
+                                  vae_weights=False)  # fmt: skip
+        trainer = to_dataclass(meta["config"]["trainer"], TrainerConfig)
+        return build_policy(pcfg, encoder, 0), trainer.optim()
+
+    model, meta, step = restore_ema(run_dir, step, build)
+    return LoadedPolicy(
+        model=model,
+        action_stats=ActionNormalizer.from_dict(meta["action_stats"]),
+        proprio_stats=ActionNormalizer.from_dict(meta["proprio_stats"]),
+        task=meta["config"]["task"],
+        env=TaskConfig(**meta["env"]),
+        config=json.loads(json.dumps(meta["config"])),
+        step=step,
+    )
