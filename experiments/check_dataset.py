@@ -2,10 +2,12 @@
 
     python -m experiments.check_dataset path=data/play.zarr [validate=full]
 
-``validate=open`` (default) checks the structure (every chunk file present, schema shapes and
-dtypes, ``episode_ends``) and the low-dimensional values; ``validate=full`` reads every frame
-(decodes every chunk, NaN / inf, timestamps, tactile activity). Prints a report and exits 1
-when anything is wrong, naming the array, chunk, episode, key or frame at fault.
+``validate=open`` (default) checks the structure (metadata files parse, required arrays and at
+least one episode there, no empty episode, every chunk file present and as long as its header
+says, schema shapes and dtypes, ``episode_ends``) and the low-dimensional values (finite,
+plausible ranges, timestamps); ``validate=full`` reads every frame (decodes every chunk, NaN /
+inf, timestamps, tactile activity). Prints a report listing every problem, one line each naming
+the file, array, chunk, episode, key or frame at fault, and exits 1 when there is any.
 """
 
 from __future__ import annotations

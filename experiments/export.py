@@ -7,6 +7,10 @@ A ``train_policy`` run exports its policy, a pretraining run (TPP or BYOL) its t
 encoder; ``what=tactile_encoder`` on a policy with a frozen encoder exports that encoder.
 Load the artifact on the robot computer with ``exumi_jax.deploy.load(DIR)`` (jax + numpy
 only). See :mod:`exumi_jax.export` and :mod:`exumi_jax.deploy`.
+
+``overwrite=true`` replaces an existing artifact only once the new one is complete (a wrong
+``step=``, a full disk or Ctrl-C leave the old one), and never a folder that is not an
+``exumi-deploy`` artifact.
 """
 
 from __future__ import annotations
@@ -24,7 +28,8 @@ class ExportConfig:
     step; None = the newest), ``calibration`` (the left and right 9DTact sensor directories
     whose raw frames the artifact accepts; empty = the packaged calibration the simulator
     renders with), ``tactile_scale`` (the 3-channel representation's scale), ``platforms``
-    (what the program is lowered for), ``overwrite`` (replace an existing artifact)."""
+    (what the program is lowered for), ``overwrite`` (replace an existing artifact, once the new
+    one is complete; a folder that is not an artifact is refused)."""
 
     checkpoint: str = "???"
     out: str = "???"

@@ -15,10 +15,13 @@ boilerplate of an entry point in ``experiments/``:
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
+import signal
 import sys
-from collections.abc import Callable
+import threading
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -27,7 +30,10 @@ from hydra.core.config_store import ConfigStore
 from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
-__all__ = ["ConfigError", "register_schema", "to_dataclass", "run_or_exit", "hydra_entry_point"]
+__all__ = [
+    "ConfigError", "Terminated", "sigterm_interrupts", "register_schema", "to_dataclass", "unknown_keys", "run_or_exit",
+    "hydra_entry_point",
+]  # fmt: skip
 
 T = TypeVar("T")
 
@@ -40,15 +46,81 @@ class ConfigError(ValueError):
     """A configuration key or value is invalid; the message says which."""
 
 
+class Terminated(KeyboardInterrupt):
+    """The process was asked to stop by SIGTERM (what a cluster scheduler or ``kill`` sends):
+    raised where a long job handles it like Ctrl-C, so its ``finally`` blocks run (a pending
+    checkpoint is finished, a lock released) before the process ends."""
+
+
+@contextlib.contextmanager
+def sigterm_interrupts() -> Iterator[None]:
+    """Within the block, SIGTERM raises :class:`Terminated` in the main thread (once: a second
+    SIGTERM while the job winds down is ignored, so the cleanup is not cut short). Outside the
+    main thread it changes nothing (signal handlers belong to the main thread)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    fired = False
+
+    def handler(signum: int, frame: Any) -> None:
+        nonlocal fired
+        if fired:
+            print("SIGTERM again: still finishing the pending writes", file=sys.stderr)
+            return
+        fired = True
+        raise Terminated(f"terminated by signal {signum} (SIGTERM)")
+
+    old = signal.signal(signal.SIGTERM, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, old)
+
+
 def register_schema(name: str, node: type, group: str | None = None) -> None:
     """Register dataclass ``node`` under ``name`` (optionally in ``group``) in the ConfigStore."""
     ConfigStore.instance().store(name=name, node=node, group=group)
 
 
+def unknown_keys(
+    cfg: DictConfig | dict[str, Any], schema: DictConfig, prefix: str = ""
+) -> list[str]:
+    """Dotted keys of ``cfg`` that the structured ``schema`` does not have. Only dataclass
+    nodes are checked: a ``dict`` field takes any key. OmegaConf's merge would refuse these
+    keys on a plain tree but drops them silently on a tree typed by the same dataclass (what
+    Hydra composes, ``+key=value`` included)."""
+    if isinstance(cfg, DictConfig):
+        items = cfg.items_ex(resolve=False) if not cfg._is_missing() and not cfg._is_none() else []
+    elif isinstance(cfg, dict):
+        items = cfg.items()
+    else:
+        return []
+    typed = OmegaConf.get_type(schema) not in (dict, None)
+    out = []
+    for key, value in items:
+        where = f"{prefix}{key}"
+        try:  # also a field whose value is missing (``???``)
+            child = schema._get_node(key)
+        except OmegaConfBaseException:  # a struct-mode node refuses unknown keys
+            child = None
+        if typed and child is None:
+            out.append(where)
+            continue
+        if isinstance(child, DictConfig) and not child._is_missing() and not child._is_none():
+            out += unknown_keys(value, child, where + ".")
+    return out
+
+
 def to_dataclass(cfg: DictConfig | dict[str, Any], cls: type[T]) -> T:
-    """Merge ``cfg`` onto the schema ``cls`` (unknown keys and wrong types fail) and build it."""
+    """Merge ``cfg`` onto the schema ``cls`` (unknown keys, ``+key=value`` ones included, and
+    wrong types fail) and build it."""
     try:
         schema = OmegaConf.structured(cls)
+        if unknown := unknown_keys(cfg, schema):
+            raise ConfigError(
+                f"invalid {cls.__name__}: unknown key(s) {', '.join(map(repr, unknown))} "
+                "(a misspelt name? every key must be in the schema, also with +key=value)"
+            )
         merged = OmegaConf.merge(schema, cfg)
         obj = OmegaConf.to_object(merged)
     except OmegaConfBaseException as err:
@@ -81,6 +153,10 @@ def run_or_exit(
         _exit(err, 2)
     try:
         return fn(obj)
+    except Terminated as err:
+        print(f"error: {err}; what was written is kept (rerun the command to resume)",
+              file=sys.stderr)  # fmt: skip
+        sys.exit(143)
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         sys.exit(130)
@@ -117,9 +193,25 @@ def _exit(err: BaseException, code: int) -> None:
 _EXPECTED = (ConfigError, FileNotFoundError, FileExistsError, PermissionError)
 
 
+def _project_cause(err: BaseException) -> BaseException | None:
+    """The first error of this package in ``err``'s chain of causes (``raise ... from``, or
+    raised while handling it), e.g. a dataset error re-raised by a data-loader worker pool."""
+    seen: set[int] = set()
+    cur: BaseException | None = err
+    while cur is not None and id(cur) not in seen:
+        seen.add(id(cur))
+        if _project_error(cur):
+            return cur
+        cur = cur.__cause__ or cur.__context__
+    return None
+
+
 def error_line(err: BaseException) -> str:
     """One line for an error: its message (the first line; ``KeyError`` without its quotes), and
-    for errors of other libraries the exception type and a hint where the traceback is."""
+    for errors of other libraries the exception type and a hint where the traceback is. An
+    error of another library caused by one of this package's is told by the latter."""
+    if not _project_error(err) and (cause := _project_cause(err)) is not None:
+        err = cause
     msg = err.args[0] if isinstance(err, KeyError) and err.args else str(err)
     msg = str(msg).strip()
     lines = [ln for ln in msg.splitlines() if ln.strip()]

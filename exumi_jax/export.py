@@ -7,14 +7,22 @@ serialized with ``jax.export`` (StableHLO) with a symbolic batch size; its param
 run's EMA weights, passed as a flat list (``params.npz``), so the artifact can be inspected
 and the function needs no model code. See :mod:`exumi_jax.deploy` for the layout; the
 manifest lists every file with its SHA-256, and the format version.
+
+Writing is all or nothing (:func:`exumi_jax.data.replace.staged_output`, as for datasets): the
+artifact is written into a hidden sibling of ``out`` and renamed into place only when complete;
+replacing one (``overwrite``) moves the old one aside, renames the new one in, then deletes the
+old one, so a failure or Ctrl-C at any point leaves the old artifact or the new one, never a mix
+or nothing. Only a folder whose manifest says it is an ``exumi-deploy`` artifact, holding
+nothing else, is ever replaced. The leftovers of a writer that was killed are removed, or a
+moved-aside artifact put back, by the next export into the same folder.
 """
 
 from __future__ import annotations
 
 import datetime
 import json
+import os
 import platform
-import shutil
 import subprocess
 from dataclasses import asdict
 from pathlib import Path
@@ -30,12 +38,13 @@ from exumi_jax import deploy
 from exumi_jax.assets import SENSOR_LEFT
 from exumi_jax.batch import HISTORY_FRAMES, OBS_PROPRIO, OBS_RGB, OBS_TACTILE
 from exumi_jax.data import tactile
+from exumi_jax.data.replace import remove_dead_leftovers, staged_output
 from exumi_jax.engine.loop import jsonable
 from exumi_jax.engine.step import ModelBinder
 from exumi_jax.policy.trainer import LoadedPolicy, load_policy
 from exumi_jax.pretraining.model import checkpoint_step, load_run
 
-__all__ = ["export", "write_artifact", "run_kind", "code_version"]
+__all__ = ["export", "write_artifact", "run_kind", "code_version", "require_artifact", "not_ours"]
 
 WHAT = ("policy", "tactile_encoder")
 
@@ -242,6 +251,59 @@ def _load(run_dir: Path, what: str, step: int | None):
             checkpoint_step(run_dir, step))  # fmt: skip
 
 
+# ------------------------------------------------------------------------------ writing safely
+def not_ours(path: str | Path) -> str:
+    """Why the existing ``path`` must not be replaced by an export (``""``: it is an artifact
+    written by :func:`write_artifact`: its ``manifest.json`` has this format, an integer format
+    version and a known kind, and the folder holds nothing the manifest does not list)."""
+    path = Path(path)
+    if path.is_symlink() or not path.is_dir():
+        return "not a directory"
+    manifest = path / deploy.MANIFEST
+    if not manifest.is_file():
+        return f"no {deploy.MANIFEST}"
+    try:
+        m = json.loads(manifest.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+        return f"its {deploy.MANIFEST} is not valid JSON"
+    if not isinstance(m, dict) or m.get("format") != deploy.FORMAT:
+        fmt = m.get("format") if isinstance(m, dict) else None
+        return f"its {deploy.MANIFEST} has format {fmt!r}, not {deploy.FORMAT!r}"
+    version = m.get("format_version")
+    if not isinstance(version, int) or isinstance(version, bool):
+        return f"its {deploy.MANIFEST} has no integer format_version"
+    if m.get("kind") not in WHAT:
+        return f"its {deploy.MANIFEST} has kind {m.get('kind')!r}"
+    listed = set(m.get("files", {})) if isinstance(m.get("files"), dict) else set()
+    extra = sorted(p.name for p in path.iterdir() if p.name not in listed | {deploy.MANIFEST})
+    if extra:
+        return f"it holds files its manifest does not list: {extra[:5]}"
+    return ""
+
+
+def require_artifact(out: Path) -> None:
+    """``FileExistsError`` (one line) unless ``out`` is an artifact of ours (:func:`not_ours`)."""
+    if reason := not_ours(out):
+        raise FileExistsError(
+            f"{out} exists and is not an {deploy.FORMAT} artifact ({reason}); not replacing "
+            "it, give another out="
+        )
+
+
+def _fsync(path: Path) -> None:
+    """The file's data on disk before a name points at it (best effort)."""
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
 def export(
     run_dir: str | Path,
     out: str | Path,
@@ -254,23 +316,23 @@ def export(
     overwrite: bool = False,
 ) -> Path:
     """Write the artifact of ``run_dir`` to ``out`` (a new directory; ``overwrite`` replaces
-    an existing artifact). ``what``: ``policy`` | ``tactile_encoder`` (default: what the run
-    trained). ``calibration``: the two 9DTact sensor directories (left, right) whose raw frames
-    the artifact accepts (default: the packaged calibration the simulator renders with)."""
+    an existing artifact, and only an artifact, once the new one is complete). ``what``:
+    ``policy`` | ``tactile_encoder`` (default: what the run trained). ``calibration``: the two
+    9DTact sensor directories (left, right) whose raw frames the artifact accepts (default: the
+    packaged calibration the simulator renders with)."""
     run_dir, out = Path(run_dir), Path(out)
     what = what or run_kind(run_dir)
     if what not in WHAT:
         raise ValueError(f"what must be one of {WHAT}, got {what!r}")
-    if out.exists():
+    remove_dead_leftovers(out.absolute().parent)  # what killed exports left there
+    if out.exists() or out.is_symlink():  # before loading and lowering, which take a while
         if not overwrite:
             raise FileExistsError(f"{out} exists; give another out= or overwrite=true")
-        if not (out / deploy.MANIFEST).is_file():
-            raise FileExistsError(f"{out} exists and is not an artifact; not overwriting it")
-        shutil.rmtree(out)
+        require_artifact(out)
     obj, config, at = _load(run_dir, what, step)
     source = {"run_dir": str(run_dir.resolve()), "step": at}
     return write_artifact(obj, out, config, source, calibration, tactile_scale, platforms,
-                          symbolic_batch)  # fmt: skip
+                          symbolic_batch, overwrite=overwrite)  # fmt: skip
 
 
 def write_artifact(
@@ -282,18 +344,37 @@ def write_artifact(
     tactile_scale: float = 7.0,
     platforms: tuple[str, ...] = ("cpu", "cuda"),
     symbolic_batch: bool = True,
+    overwrite: bool = False,
 ) -> Path:
     """Write the artifact of a loaded policy, or of a tactile encoder given as ``(module,
-    tactile resolution, method)``, to the new directory ``out``; ``config`` and ``source``
-    (run dir and step) are recorded as they are (see :func:`export`)."""
+    tactile resolution, method)``, to the new directory ``out`` (``overwrite``: or in place of
+    the artifact there); ``config`` and ``source`` (run dir and step) are recorded as they are
+    (see :func:`export`). The files are written into a hidden sibling of ``out`` that is renamed
+    into place only when complete, and removed on any failure (a full disk, Ctrl-C)."""
     what = "policy" if isinstance(obj, LoadedPolicy) else "tactile_encoder"
+    out = Path(out)
+    if not out.absolute().name:
+        raise ValueError(f"out must name a directory, got {str(out)!r}")
     if what == "policy":
         built = _policy_program(obj, tuple(platforms), symbolic_batch)
     else:
         built = _encoder_program(*obj, tuple(platforms), symbolic_batch)
+    with staged_output(out, overwrite, require_ours=require_artifact) as tmp:
+        tmp.mkdir()
+        _write_files(tmp, built, config, source, what, calibration, tactile_scale, platforms,
+                     symbolic_batch)  # fmt: skip
+        for f in [*tmp.iterdir(), tmp]:
+            _fsync(f)
+    return out
+
+
+def _write_files(
+    out: Path, built: tuple, config: dict, source: dict, what: str,
+    calibration: tuple[str, str] | None, tactile_scale: float, platforms: tuple[str, ...],
+    symbolic_batch: bool,
+) -> None:  # fmt: skip
+    """The artifact's files in the (empty) directory ``out``, the manifest last."""
     blob, leaves, names, meta, stats, res = built
-    out = Path(out)
-    out.mkdir(parents=True)
     (out / deploy.FUNCTION).write_bytes(blob)
     np.savez(out / deploy.PARAMS, **{f"p{i:04d}": v for i, v in enumerate(leaves)})
     (out / deploy.CONFIG).write_text(json.dumps(config, indent=1) + "\n")
@@ -325,4 +406,3 @@ def write_artifact(
         },  # fmt: skip
     }
     (out / deploy.MANIFEST).write_text(json.dumps(manifest, indent=1) + "\n")
-    return out

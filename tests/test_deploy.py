@@ -6,6 +6,7 @@ import json
 import shutil
 import subprocess
 import sys
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -24,11 +25,23 @@ SEED = 1_000_000
 STEPS = 19  # three plans of 8 actions, the last one partly used
 
 
+_RUNS: dict[str, Path] = {}
+
+
+def tiny_policy_run(peg_demos: Path, tmp_path_factory) -> Path:
+    """The tiny policy run the artifact tests export, trained once per session (this module
+    and test_artifact_reliability.py share it; each exports into its own folders)."""
+    if str(peg_demos) not in _RUNS:
+        root = tmp_path_factory.mktemp("deploy_run")
+        run(tiny_policy_cfg(peg_demos, root / "run"), progress=False)
+        _RUNS[str(peg_demos)] = root / "run"
+    return _RUNS[str(peg_demos)]
+
+
 @pytest.fixture(scope="module")
 def artifact(peg_demos, tmp_path_factory):
-    root = tmp_path_factory.mktemp("deploy")
-    run(tiny_policy_cfg(peg_demos, root / "run"), progress=False)
-    return root / "run", export(root / "run", root / "art")
+    run_dir = tiny_policy_run(peg_demos, tmp_path_factory)
+    return run_dir, export(run_dir, tmp_path_factory.mktemp("deploy") / "art")
 
 
 @pytest.fixture(scope="module")

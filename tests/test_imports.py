@@ -15,7 +15,7 @@ ALLOWED = {
     "cli": set(),
     "batch": set(),
     # the robot computer's runtime: the numpy-only geometry, jax, numpy and the stdlib (below)
-    "deploy": {"geometry"},
+    "deploy": {"geometry", "deploy"},
     "hw": {"", "geometry", "hw"},
     "data": {"geometry", "hw", "batch", "data", "viz"},
     "sim": {"geometry", "assets", "hw", "batch", "data", "sim", "viz"},
@@ -110,22 +110,22 @@ def test_the_deploy_runtime_imports_only_jax_numpy_and_the_stdlib():
     import sys
 
     roots = set()
-    for path in (PACKAGE / "deploy.py", PACKAGE / "geometry.py"):
+    for path in (*sorted((PACKAGE / "deploy").glob("*.py")), PACKAGE / "geometry.py"):
         roots |= _third_party_roots(path, sys.stdlib_module_names)
     assert roots == {"jax", "numpy"}
 
 
 def _third_party_roots(path: Path, stdlib) -> set[str]:
-    """The top-level modules ``path`` imports that are neither the stdlib nor ``exumi_jax``'s
-    numpy-only geometry (any other part of the package counts)."""
+    """The top-level modules ``path`` imports that are neither the stdlib nor the runtime's own
+    modules or ``exumi_jax``'s numpy-only geometry (any other part of the package counts)."""
     roots = set()
     for node in ast.walk(ast.parse(path.read_text(), str(path))):
         if isinstance(node, ast.Import):
             roots |= {a.name.split(".")[0] for a in node.names}
         elif isinstance(node, ast.ImportFrom) and node.level == 0:
-            geometry = node.module == "exumi_jax.geometry" or (
+            own = node.module.startswith(("exumi_jax.geometry", "exumi_jax.deploy")) or (
                 node.module == "exumi_jax" and [a.name for a in node.names] == ["geometry"]
             )
-            if not geometry:
+            if not own:
                 roots.add(node.module.split(".")[0])
     return roots - stdlib

@@ -394,3 +394,75 @@ def test_startup_reads_a_read_only_dataset_once_per_split(tmp_path, monkeypatch,
     assert "tactile activity reused from the cache" in log2
     assert "action statistics reused from the cache" in log2
     assert tree_digest(path) == before
+
+
+# ------------------------------------------------------------------------------------ signals
+
+
+def test_sigterm_finishes_the_pending_checkpoint_and_releases_the_lock(
+    run_dir, data, monkeypatch, capsys
+):
+    """What a cluster scheduler sends: the run ends as on Ctrl-C (the checkpoint being written
+    is completed, the lock removed) and the rerun resumes from that checkpoint."""
+    import signal
+
+    from exumi_jax.cli import Terminated
+    from exumi_jax.engine.checkpoint import Checkpointer
+
+    unhandled = []
+    previous = signal.signal(signal.SIGTERM, lambda *a: unhandled.append(a))  # not the default
+    save = Checkpointer.save
+
+    def save_then_sigterm(self, step, *args):
+        save(self, step, *args)  # asynchronous: still being written when the signal comes
+        if step == 6:
+            os.kill(os.getpid(), signal.SIGTERM)
+
+    monkeypatch.setattr(Checkpointer, "save", save_then_sigterm)
+    try:
+        with pytest.raises(Terminated):
+            run(make_cfg(data, run_dir), progress=False)
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    assert not unhandled, "SIGTERM reached the previous handler: the run did not handle it"
+    assert not (run_dir / ".lock").exists()
+    ckpts = run_dir / "checkpoints"
+    assert steps_of(run_dir) == [2, 4, 6]
+    assert not [p for p in ckpts.rglob("*") if "tmp" in p.name], "a half-written checkpoint"
+    monkeypatch.setattr(Checkpointer, "save", save)
+    capsys.readouterr()
+    result = run(make_cfg(data, run_dir), progress=False)
+    assert f"resumed from {ckpts.resolve()}/6" in capsys.readouterr().out
+    assert result["step"] == 8
+
+
+# ------------------------------------------------------------------------------------ evaluation
+
+
+def test_evaluation_scores_the_ema_parameters_not_the_raw_ones(data, tmp_path):
+    from exumi_jax.engine import loop
+    from exumi_jax.engine.step import ModelBinder, make_mesh
+    from exumi_jax.pretraining.trainer import pretrain_job
+
+    cfg = make_cfg(data, tmp_path / "run", max_steps=4, eval_every=4, ema_decay=0.5, lr=2e-2)
+    job = pretrain_job(cfg)
+    result = loop.train(job, progress=False, return_state=True)
+    state = result["state"]
+    model = job.make_model()
+    bind, _ = ModelBinder.of(model)
+    val = job.make_data(1).val_loader
+    key = jax.random.fold_in(jax.random.wrap_key_data(jax.numpy.asarray(state["rng"])), 0x5EED)
+
+    def scores(params):
+        metrics, _ = loop.evaluate(
+            job.make_evaluator(bind), params, val, make_mesh(None), key,
+            cfg.trainer.eval_batches, model.batch_keys,
+        )  # fmt: skip
+        return metrics
+
+    logged, ema, raw = result["eval"], scores(state["ema"]), scores(state["params"])
+    scalar = [k for k, v in ema.items() if isinstance(v, float)]
+    apart = {k for k in scalar if abs(ema[k] - raw[k]) > 1e-3 * max(abs(raw[k]), 1e-9)}
+    assert apart, f"EMA and raw parameters must score apart for this check: {ema} vs {raw}"
+    for k in apart:
+        assert logged[k] == pytest.approx(ema[k], rel=1e-5), k

@@ -4,6 +4,10 @@ An episode is a ``dict[str, np.ndarray]`` of N frames at the camera rate. The re
 their shapes and dtypes are fixed (they are the UMI / exUMI names, so datasets move between
 the code bases); extra keys (e.g. the synthetic ground-truth labels ``sim_*``) are allowed as
 long as they have N leading frames and finite values.
+
+:data:`VALUE_RANGES` bounds the low-dim values to what a hand-held gripper can record (the
+store checks them on every read, ``check_dataset`` lists them); a value outside is a unit
+mix-up, a tracking blow-up or a damaged chunk, never a pose to train on.
 """
 
 from __future__ import annotations
@@ -16,6 +20,12 @@ __all__ = [
     "KeySpec",
     "EPISODE_KEYS",
     "IMAGE_KEYS",
+    "ValueRange",
+    "VALUE_RANGES",
+    "NON_DECREASING_KEYS",
+    "EEF_POS_LIMIT_M",
+    "GRIPPER_WIDTH_RANGE_M",
+    "ROTVEC_LIMIT_RAD",
     "EpisodeValidationError",
     "validate_episode",
 ]
@@ -54,6 +64,56 @@ EPISODE_KEYS: dict[str, KeySpec] = {
 }
 
 IMAGE_KEYS = ("camera0_rgb", "tactile_combined")
+
+# Plausible ranges of the low-dim schema keys (docs/data.md). Generous on purpose: they catch
+# values no recording can hold, not unusual motions.
+EEF_POS_LIMIT_M = 10.0  # |robot0_eef_pos| (norm), m: a room-sized task frame
+GRIPPER_WIDTH_RANGE_M = (-0.01, 0.5)  # robot0_gripper_width, m: calibration slack below 0
+ROTVEC_LIMIT_RAD = 2 * np.pi + 1e-3  # |robot0_eef_rot_axis_angle| (norm), rad: one turn + slack
+
+
+@dataclass(frozen=True)
+class ValueRange:
+    """A plausible range of one low-dim key: each frame's value (or, with ``norm``, the
+    Euclidean norm of its vector) must lie in ``[low, high]`` (in ``unit``)."""
+
+    low: float
+    high: float
+    unit: str
+    norm: bool = False
+
+    def outside(self, values: np.ndarray) -> np.ndarray:
+        """Per frame ``(N,)`` bool: frame ``i`` of ``values`` ``(N, ...)`` is out of range.
+        Non-finite values are not flagged here (the finite check names them)."""
+        v = np.asarray(values, np.float64).reshape(len(values), -1)
+        if self.norm:
+            v = np.linalg.norm(v, axis=1, keepdims=True)
+        with np.errstate(invalid="ignore"):
+            bad = (v < self.low) | (v > self.high)
+        return bad.any(axis=1)
+
+    def worst(self, values: np.ndarray) -> float:
+        """The out-of-range number of one frame ``values`` (its norm, or the component furthest
+        outside), for the error message."""
+        v = np.asarray(values, np.float64).reshape(-1)
+        if self.norm:
+            return float(np.linalg.norm(v))
+        return float(v[np.argmax(np.maximum(self.low - v, v - self.high))])
+
+    def describe(self, key: str) -> str:
+        if self.norm:
+            return f"|{key}| <= {self.high:g} {self.unit}"
+        return f"{key} in [{self.low:g}, {self.high:g}] {self.unit}"
+
+
+VALUE_RANGES: dict[str, ValueRange] = {
+    "robot0_eef_pos": ValueRange(0.0, EEF_POS_LIMIT_M, "m", norm=True),
+    "robot0_eef_rot_axis_angle": ValueRange(0.0, ROTVEC_LIMIT_RAD, "rad", norm=True),
+    "robot0_gripper_width": ValueRange(*GRIPPER_WIDTH_RANGE_M, "m"),
+}
+
+# keys whose values may not decrease within an episode (a clock), s
+NON_DECREASING_KEYS = ("timestamp",)
 
 
 class EpisodeValidationError(ValueError):
@@ -114,17 +174,18 @@ def validate_episode(
                     where,
                     f"key {key!r} must have shape {want.replace(', )', ')')}, got {value.shape}",
                 )
-        if np.issubdtype(value.dtype, np.floating) or np.issubdtype(
-            value.dtype, np.complexfloating
-        ):
+        if value.shape[0] and (
+            np.issubdtype(value.dtype, np.floating)
+            or np.issubdtype(value.dtype, np.complexfloating)
+        ):  # an empty episode is named below; reshape(0, -1) would fail here
             finite = np.isfinite(value).reshape(value.shape[0], -1).all(axis=1)
             if not finite.all():
                 frame = int(np.argmin(finite))
                 _fail(where, f"key {key!r} has NaN or inf at frame {frame}")
     if n == 0:
         _fail(where, "episode has no frames")
-    ts = episode["timestamp"]
-    steps = np.diff(ts)
+    ts = episode.get("timestamp")  # absent from UMI stores read as they are
+    steps = np.diff(ts) if ts is not None else np.zeros(0)
     if np.any(steps <= 0):
         i = int(np.nonzero(steps <= 0)[0][0])
         _fail(

@@ -14,9 +14,12 @@
 Both are cached under ``<cache root>/stats/<dataset identity>/`` (``$EXUMI_CACHE`` or
 ``~/.cache/exumi_jax``), never inside the dataset: training opens the dataset read-only, so
 two hosts never race on it and a read-only dataset is not recomputed every run. The identity
-hashes the dataset's real path, its arrays' shapes, dtypes and chunking, and the modification
-stamps of every array folder (zarr writes each chunk by rename, which stamps its folder) or of
-the zip file: a dataset that changes gets new statistics. Non-finite statistics are never
+hashes the dataset's real path, its arrays' shapes, dtypes and chunking, the modification
+stamps of every array folder (zarr writes each chunk by rename, which stamps its folder), and
+``(mtime_ns, size, inode)`` of every chunk file of the arrays the statistics read (the low-dim
+arrays, ``tactile_combined``, ``meta/episode_ends``): a chunk rewritten in place, same name and
+size, changes its mtime, and one replaced by rename its inode. A zip dataset is stamped by
+its file. A dataset that changes gets new statistics. Non-finite statistics are never
 saved (the low-dim values are checked first, naming the key, episode and frame at fault).
 """
 
@@ -97,8 +100,35 @@ class ActionNormalizer:
 
 
 # ---------------------------------------------------------------------- the cache
+def _chunk_stamps(folder: Path, digest: Any) -> None:
+    """Feed ``name, mtime_ns, size, inode`` of every file under ``folder`` (nested chunk keys
+    included) into ``digest``, in name order. One ``os.scandir`` per folder and one stat per
+    file: no chunk is opened."""
+    stack = [folder]
+    while stack:
+        here = stack.pop()
+        try:
+            with os.scandir(here) as it:
+                entries = sorted(it, key=lambda e: e.name)
+        except FileNotFoundError:
+            continue
+        for entry in entries:
+            if entry.is_dir(follow_symlinks=False):
+                stack.append(Path(entry.path))
+                continue
+            st = entry.stat(follow_symlinks=False)
+            rel = os.path.relpath(entry.path, folder)
+            digest.update(f"{rel}\0{st.st_mtime_ns}\0{st.st_size}\0{st.st_ino}\n".encode())
+
+
+def _stats_arrays(ds: DatasetStore) -> list[str]:
+    """The arrays derived statistics read: low-dim ones and the tactile images."""
+    return [k for k in ds.keys if ds.array(k).ndim <= 2 or k == "tactile_combined"]
+
+
 def dataset_identity(ds: DatasetStore) -> str:
-    """A hash of what the statistics depend on: real path, array layout, modification stamps."""
+    """A hash of what the statistics depend on: real path, array layout, modification stamps
+    of the array folders and of every chunk file the statistics read."""
     path = Path(ds.path).resolve()
     parts: list[Any] = [str(path)]
     for key in ds.keys:
@@ -112,6 +142,11 @@ def dataset_identity(ds: DatasetStore) -> str:
             zarray = path / sub / ".zarray"
             if zarray.exists():
                 parts.append([sub + "/.zarray", zarray.stat().st_mtime_ns])
+        stamps = hashlib.sha256()
+        for sub in ["meta/episode_ends", *(f"data/{k}" for k in _stats_arrays(ds))]:
+            stamps.update(f"{sub}\n".encode())
+            _chunk_stamps(path / sub, stamps)
+        parts.append(["chunk files", stamps.hexdigest()])
     else:
         st = path.stat()
         parts.append([st.st_size, st.st_mtime_ns])

@@ -20,9 +20,12 @@ tools, including JPEG-XL-compressed images (the ``imagecodecs`` codecs are regis
 
 Opening checks what is cheap to check (every chunk file of every committed frame present,
 ``episode_ends`` consistent, per-frame shapes and dtypes of the schema keys); reading checks
-values: a chunk that goes missing after the open is an error naming the array and the chunk
-(zarr itself would return zeros), and a NaN or inf in a float array is an error naming the key,
-episode and frame. ``experiments.check_dataset`` reads everything.
+chunks and values: a chunk that goes missing after the open, is shorter or longer than its
+header says, or does not decode is an error naming the array, the chunk, its episode and frame
+(zarr itself would return zeros or a bare codec message); a NaN or inf in a float array, a
+low-dim value outside its plausible range (``schema.VALUE_RANGES``) or a timestamp that goes
+backwards within an episode is an error naming the key, episode and frame.
+``experiments.check_dataset`` lists every such problem.
 
 Replacing a dataset (``overwrite=true`` of the CLIs) goes through
 :func:`exumi_jax.data.replace.staged_output`: the
@@ -43,11 +46,18 @@ import numcodecs
 import numpy as np
 import zarr
 
+from exumi_jax.data.layout import open_layout
 from exumi_jax.data.replace import is_our_dataset, require_replaceable
-from exumi_jax.data.schema import EPISODE_KEYS, IMAGE_KEYS, validate_episode
+from exumi_jax.data.schema import (
+    IMAGE_KEYS,
+    validate_episode,
+)
+from exumi_jax.data.values import check_order, check_values
 from exumi_jax.data.zarr_backend import (
     FORMAT_VERSION,
     WRITER,
+    CorruptChunkError,
+    ImplausibleValueError,
     MissingChunkError,
     NonFiniteValueError,
     StoreError,
@@ -55,6 +65,7 @@ from exumi_jax.data.zarr_backend import (
     describe_error,
     directory_store,
     missing_chunks,
+    open_array,
     open_zarr_store,
 )
 
@@ -62,7 +73,9 @@ __all__ = [
     "DatasetStore",
     "StoreError",
     "MissingChunkError",
+    "CorruptChunkError",
     "NonFiniteValueError",
+    "ImplausibleValueError",
     "open_dataset",
     "create_dataset",
     "is_our_dataset",
@@ -103,32 +116,11 @@ class DatasetStore:
         self.path = path
         self._store = store
         self.writable = writable
-        if "meta" not in root or "episode_ends" not in root["meta"]:
-            raise StoreError(f"{path}: not a replay-buffer dataset (no meta/episode_ends)")
-        if "data" not in root:
-            raise StoreError(f"{path}: not a replay-buffer dataset (no data/ group)")
+        self._ends_arr, self._ends, self._arrays = open_layout(root, path)
         self._data = root["data"]
-        self._ends_arr = root["meta"]["episode_ends"]
-        self._ends = np.asarray(self._ends_arr[:], dtype=np.int64)
-        if len(self._ends) and (np.any(np.diff(self._ends) < 0) or self._ends[0] < 0):
-            raise StoreError(f"{path}: meta/episode_ends is not non-decreasing")
-        # Cache array handles: opening a zarr array re-reads its metadata.
-        self._arrays = {k: self._data[k] for k in self._data.array_keys()}
+        if hasattr(store, "locate"):  # chunk errors name the episode and frame
+            store.locate = self.episode_of
         committed = int(self._ends[-1]) if len(self._ends) else 0
-        if len(self._ends) and int(self._ends[0]) == 0:
-            raise StoreError(f"{path}: meta/episode_ends starts with an empty episode")
-        for key, arr in self._arrays.items():
-            if arr.shape[0] < committed:
-                raise StoreError(
-                    f"{path}: data/{key} has {arr.shape[0]} frames but meta/episode_ends "
-                    f"commits {committed}: the store is truncated"
-                )
-            spec = EPISODE_KEYS.get(key)
-            if spec is not None and not spec.matches(arr.shape[1:], arr.dtype):
-                raise StoreError(
-                    f"{path}: data/{key} is {arr.dtype}{list(arr.shape[1:])} per frame; the "
-                    f"schema wants {spec.dtype}{['*' if d is None else d for d in spec.frame_shape]}"
-                )
         if check_chunks:
             for key, arr in self._arrays.items():
                 self._check_chunks(key, arr, committed)
@@ -152,26 +144,23 @@ class DatasetStore:
         return e, int(frame) - start
 
     def _check_finite(self, key: str, values: np.ndarray, global_frames: np.ndarray) -> None:
-        """NaN / inf in a float array is an error naming the key, episode and frame."""
-        if not np.issubdtype(values.dtype, np.floating) or values.size == 0:
-            return
-        ok = np.isfinite(values.reshape(len(values), -1)).all(axis=1)
-        if not ok.all():
-            bad = np.nonzero(~ok)[0]
-            e, f = self.episode_of(int(global_frames[bad[0]]))
-            raise NonFiniteValueError(
-                f"{self.path}: data/{key} has NaN or inf at episode {e}, frame {f}"
-                + (f" (and {len(bad) - 1} more frames)" if len(bad) > 1 else "")
-            )
+        """See :func:`exumi_jax.data.values.check_values`."""
+        check_values(self.path, key, values, global_frames, self.episode_of)
+
+    def _check_order(self, key: str, values: np.ndarray, start: int) -> None:
+        """See :func:`exumi_jax.data.values.check_order`."""
+        check_order(self.path, key, values, start, self._ends, self.episode_of)
 
     def lowdim(self, keys: Iterable[str]) -> dict[str, np.ndarray]:
-        """Every committed frame of each (low-dimensional) key, values checked to be finite."""
+        """Every committed frame of each (low-dimensional) key, values checked to be finite,
+        within ``schema.VALUE_RANGES`` and (timestamps) non-decreasing within each episode."""
         n = self.num_frames
         out = {}
         for key in keys:
             self._check_key(key)
             out[key] = self._arrays[key][:n]
             self._check_finite(key, out[key], np.arange(n))
+            self._check_order(key, out[key], 0)
         return out
 
     # ------------------------------------------------------------------ properties
@@ -197,7 +186,28 @@ class DatasetStore:
 
     @property
     def attrs(self) -> dict[str, Any]:
-        return dict(self._root.attrs.asdict())
+        """The dataset attributes (``.zattrs``); a broken file is a StoreError naming it."""
+        try:
+            value = self._root.attrs.asdict()
+        except ValueError as err:  # json.JSONDecodeError
+            raise StoreError(
+                f"{self.path}: .zattrs is not valid JSON ({describe_error(err)})"
+            ) from err
+        if not isinstance(value, dict):
+            raise StoreError(f"{self.path}: .zattrs is not a JSON object")
+        return dict(value)
+
+    def chunk_file_problems(self) -> list[str]:
+        """One line per chunk file of a committed frame (``data/`` arrays, ``meta/episode_ends``)
+        whose length does not fit its Blosc header or one uncompressed chunk. Reads only the
+        first bytes of each file; what a read would raise as :class:`CorruptChunkError`."""
+        check = getattr(self._store, "chunk_problems", None)
+        if check is None:
+            return []
+        out = check(self._ends_arr, len(self._ends))
+        for arr in self._arrays.values():
+            out += check(arr, self.num_frames)
+        return out
 
     def frame_spec(self) -> dict[str, tuple[tuple[int, ...], np.dtype]]:
         """key -> (per-frame shape, dtype) of what the store holds."""
@@ -254,6 +264,7 @@ class DatasetStore:
             self._check_key(key)
             out[key] = self._arrays[key][e0 + start : e0 + stop]
             self._check_finite(key, out[key], np.arange(e0 + start, e0 + stop))
+            self._check_order(key, out[key], e0 + start)
         return out
 
     def take(
@@ -332,7 +343,7 @@ class DatasetStore:
         frame_shape = value.shape[1:]
         per_frame = key in IMAGE_KEYS or value.ndim >= 4
         chunks = (1,) + frame_shape if per_frame else (LOWDIM_CHUNK,) + frame_shape
-        self._arrays[key] = self._data.create_dataset(
+        self._data.create_dataset(
             key,
             shape=(0,) + frame_shape,
             chunks=chunks,
@@ -340,6 +351,7 @@ class DatasetStore:
             compressor=self._compressor,
             write_empty_chunks=True,  # an absent chunk always means lost data (see _StrictChunks)
         )
+        self._arrays[key] = open_array(self._data, key)
 
     # ------------------------------------------------------------------ derived metadata
     def read_meta(self, name: str) -> tuple[np.ndarray, dict[str, Any]] | None:

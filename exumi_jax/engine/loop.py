@@ -33,6 +33,7 @@ import jax.numpy as jnp
 from flax import nnx
 from tqdm import tqdm
 
+from exumi_jax.cli import sigterm_interrupts
 from exumi_jax.engine import distributed
 from exumi_jax.engine.checkpoint import Checkpointer
 from exumi_jax.engine.config import TrainerConfig
@@ -116,8 +117,14 @@ def train(
     :class:`~exumi_jax.engine.errors.RunDirLocked` when another run holds ``run_dir``,
     :class:`~exumi_jax.engine.errors.ResumeMismatch` when the config does not fit the run
     being resumed and :class:`~exumi_jax.engine.errors.NoUsableCheckpoint` when no
-    checkpoint restores.
+    checkpoint restores. SIGTERM, like Ctrl-C, raises (:class:`~exumi_jax.cli.Terminated`) after
+    the pending checkpoint is written and the lock released.
     """
+    with sigterm_interrupts():  # a scheduler's SIGTERM ends the run as Ctrl-C does
+        return _train_in(job, progress, stop_at, return_state)
+
+
+def _train_in(job: Job, progress: bool, stop_at: int | None, return_state: bool) -> dict[str, Any]:
     if job.distributed:
         distributed.initialize()  # before the first computation
     run_dir = Path(job.run_dir)

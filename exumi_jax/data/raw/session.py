@@ -204,6 +204,14 @@ def process_session(
     root = Path(session)
     if not root.is_dir():
         raise SessionError(f"{root}: no such session folder")
+    proc = root / "processed"
+    if not os.access(proc if proc.is_dir() else root, os.W_OK | os.X_OK):
+        # checked first: otherwise the whole dataset is written before the report fails
+        raise SessionError(
+            f"{proc if proc.is_dir() else root} is not writable: process_session keeps its "
+            f"report (and the fitted latency) in {proc}; make it writable (the raw streams and "
+            "videos are only read)"
+        )
     notes: list[str] = []
     try:
         pose = _monotonic("pose", read_npz_stream(root / "streams" / "pose"), notes)
