@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import subprocess
 
 import jax.numpy as jnp
@@ -118,3 +119,25 @@ def test_one_error_line_names_the_project_error_under_a_library_one():
     assert line == "/d.zarr: data/tactile_combined chunk '3.0.0.0' is truncated"
     assert error_line(RuntimeError("plain")).startswith("RuntimeError: plain")
     assert json.dumps(line)  # one line
+
+
+def test_appending_into_an_unwritable_folder_is_one_clear_error(tmp_path, monkeypatch):
+    from exumi_jax.data.store import create_dataset
+
+    real = os.access
+    monkeypatch.setattr(os, "access", lambda p, m: False if str(p) == str(tmp_path) else real(p, m))
+    with pytest.raises(PermissionError, match="cannot create a dataset in .* \\(not writable\\)"):
+        create_dataset(tmp_path / "s.zarr")  # what process_session does for a new out=
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_the_default_dataset_cache_cleans_a_killed_generators_sibling(tmp_path):
+    from exumi_jax.sim.default_dataset import DataConfig, resolve_dataset
+
+    cfg = DataConfig(cache_dir=str(tmp_path), synthetic=TINY)
+    first = resolve_dataset(cfg, progress=False)
+    shutil.rmtree(first)
+    killed = tmp_path / f".{first.name}.partial-{_dead_pid()}-0a0b"
+    killed.mkdir()
+    assert resolve_dataset(cfg, progress=False) == first
+    assert sorted(p.name for p in tmp_path.iterdir()) == [first.name]

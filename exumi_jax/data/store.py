@@ -28,9 +28,7 @@ backwards within an episode is an error naming the key, episode and frame.
 ``experiments.check_dataset`` lists every such problem.
 
 Replacing a dataset (``overwrite=true`` of the CLIs) goes through
-:func:`exumi_jax.data.replace.staged_output`: the
-new dataset is written to a temporary sibling and renamed into place, and only a dataset this
-code wrote (a marker in its attributes) is ever replaced.
+:func:`exumi_jax.data.replace.staged_output`.
 """
 
 from __future__ import annotations
@@ -434,6 +432,9 @@ def create_dataset(
         if not overwrite:
             raise FileExistsError(f"{path} exists; pass overwrite=true to replace it")
         require_replaceable(path)
+    parent = path.absolute().parent
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise PermissionError(f"{path}: cannot create a dataset in {parent} (not writable)")
     store = directory_store(path)
     root = zarr.group(store=store, overwrite=True)
     root.require_group("data")

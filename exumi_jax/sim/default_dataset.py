@@ -2,16 +2,14 @@
 
 With ``data.path`` unset, the synthetic default is generated once into a cache directory
 keyed by the generator settings and version, and reused afterwards. Generation writes into a
-temporary directory that is renamed into place when complete, so an interrupted run never
-leaves a half-written cache entry behind.
+hidden temporary sibling that is renamed into place when complete, so an interrupted run never
+leaves a half-written cache entry behind (and the next one removes a killed run's sibling).
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
-import os
-import shutil
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -59,12 +57,10 @@ def resolve_dataset(cfg: DataConfig, progress: bool = True) -> Path:
     if path.exists():
         return path
     root.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + f".partial-{os.getpid()}")
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    generate_dataset(tmp, syn, progress=progress)
-    try:
-        os.replace(tmp, path)
-    except OSError:  # another process finished first: keep theirs
-        shutil.rmtree(tmp, ignore_errors=True)
+    try:  # written to a hidden sibling and renamed into place (data/replace.py)
+        generate_dataset(path, syn, progress=progress)
+    except FileExistsError:
+        if not path.exists():
+            raise
+        # another process finished the same default first: keep theirs
     return path
