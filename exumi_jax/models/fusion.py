@@ -127,8 +127,10 @@ class FusionTransformer(nnx.Module):
         use_history: bool = True,
         use_action: bool = True,
         mask_key: jax.Array | None = None,
+        drop_action: jax.Array | None = None,
     ) -> jax.Array:
-        """Encoder tokens ``(B, 1 + T_h N + A, D)``."""
+        """Encoder tokens ``(B, 1 + T_h N + A, D)``. ``drop_action`` ``(B,)`` bool: samples
+        whose action tokens are the null action embedding (condition dropout)."""
         b, th = history_offsets.shape
         d = self.cfg.width
         if use_history:
@@ -146,6 +148,8 @@ class FusionTransformer(nnx.Module):
             if use_action
             else jnp.broadcast_to(self.null_action[...], actions.shape[:2] + (d,))
         )
+        if drop_action is not None and use_action:
+            a = jnp.where(drop_action[:, None, None], self.null_action[...], a)
         a = a + self.action_pos[...][None] + self.type_emb[...][2]
         if mask_key is not None:
             kh, ka = jax.random.split(mask_key)

@@ -44,6 +44,8 @@ from exumi_jax.batch import (
     ACTION,
     ACTION_DIM,
     ACTION_HORIZON,
+    CHUNK_FRAMES,
+    CURRENT,
     OBS_HORIZON,
     OBS_PROPRIO,
     OBS_RGB,
@@ -93,7 +95,11 @@ class PolicyConfig:
     encoder's feature size; ``direct``: its ``direct.feature_dim``), the denoiser's
     ``width`` / ``depth`` / ``heads``, the DDPM ``train_steps`` and DDIM ``sample_steps``,
     ``prediction`` (``eps`` or ``v``) and ``x0_clip`` (the clean-action estimate is clipped to
-    +- this many standard deviations while sampling)."""
+    +- this many standard deviations while sampling). ``tactile_frame_step``: with a frozen
+    encoder, how many of the encoder's frames (the pretraining data's frame rate) lie between two
+    consecutive frames of an observation's tactile history, so the encoder reads them at the
+    offsets it was trained on (e.g. 3: 10 Hz frames for a 30 fps encoder, -9, -6, -3, 0);
+    0 = the encoder's default, consecutive frames."""
 
     image_size: int = 64
     obs_horizon: int = OBS_HORIZON
@@ -114,9 +120,12 @@ class PolicyConfig:
     sample_steps: int = 8
     prediction: str = "v"  # eps breaks at the first DDIM step: alpha_bar[T-1] ~ 2e-7
     x0_clip: float = 5.0
+    tactile_frame_step: int = 0
 
     def __post_init__(self) -> None:
         p = []
+        if self.tactile_frame_step < 0:
+            p.append(f"policy.tactile_frame_step must be >= 0, got {self.tactile_frame_step}")
         if self.tactile not in TACTILE_MODES:
             p.append(f"policy.tactile must be one of {TACTILE_MODES}, got {self.tactile!r}")
         if self.image_size % self.vit.patch_size:
@@ -250,6 +259,15 @@ class DiffusionPolicy(nnx.Module):
         keys = (OBS_RGB, OBS_PROPRIO, ACTION)
         return keys + ((OBS_TACTILE,) if self.cfg.tactile != "none" else ())
 
+    def frame_indices(self, n: int) -> jax.Array | None:
+        """``(n, 8)`` frame indices of a tactile history (then 4 unused future slots) in the
+        frozen encoder's frame units, relative to the current frame; None = its default."""
+        step = self.cfg.tactile_frame_step
+        if step == 0:
+            return None
+        rel = step * (jnp.arange(CHUNK_FRAMES) - CURRENT)
+        return jnp.broadcast_to(rel, (n, CHUNK_FRAMES))
+
     def encode_obs(self, obs: dict[str, jax.Array]) -> jax.Array:
         """``(B, obs_horizon * (vit.width + proprio_dim + tactile_features))``."""
         rgb = obs[OBS_RGB]
@@ -259,7 +277,11 @@ class DiffusionPolicy(nnx.Module):
         if self.cfg.tactile != "none":
             hist = rearrange(obs[OBS_TACTILE], "b t k h w c -> (b t) k h w c")
             if self.cfg.tactile == "frozen":
-                feat = jax.lax.stop_gradient(self.tactile_encoder.encode_tactile(hist))
+                feat = jax.lax.stop_gradient(
+                    self.tactile_encoder.encode_tactile(
+                        hist, frame_indices=self.frame_indices(b * to)
+                    )
+                )
             else:  # direct: the current frame of each observation step
                 feat = self.direct(hist[:, -1])
             parts.append(rearrange(feat, "(b t) d -> b t d", b=b, t=to))

@@ -163,7 +163,10 @@ class TPP(nnx.Module):
         h = HISTORY_FRAMES
         return frame_indices[:, :h] - current, frame_indices[:, h:] - current
 
-    def _condition(self, hist_tokens, batch, mask_key=None) -> jax.Array:
+    def _condition(self, hist_tokens, batch, mask_key=None, drop_key=None) -> jax.Array:
+        """``drop_key`` (training only): with ``cfg.condition_dropout`` > 0, each sample's
+        actions and its RGB are replaced by their null embeddings with that probability (each
+        on its own), so that the null embeddings a frozen query uses are trained."""
         cfg = self.cfg
         h_off, f_off = self.offsets(batch["frame_indices"])
         b = hist_tokens.shape[0]
@@ -172,10 +175,17 @@ class TPP(nnx.Module):
             if cfg.use_rgb
             else jnp.broadcast_to(self.null_rgb[...], (b, cfg.fusion.width))
         )
+        drop_action = None
+        if drop_key is not None and cfg.condition_dropout > 0:
+            k_a, k_r = jax.random.split(drop_key)
+            drop_action = jax.random.bernoulli(k_a, cfg.condition_dropout, (b,))
+            drop_rgb = jax.random.bernoulli(k_r, cfg.condition_dropout, (b,))
+            rgb = jnp.where(drop_rgb[:, None], self.null_rgb[...].astype(rgb.dtype), rgb)
         with jax.named_scope("fusion_encoder"):
             enc = self.fusion.encode(
-                hist_tokens, h_off, batch["actions"], rgb, cfg.use_history, cfg.use_action, mask_key
-            )
+                hist_tokens, h_off, batch["actions"], rgb, cfg.use_history, cfg.use_action,
+                mask_key, drop_action,
+            )  # fmt: skip
         with jax.named_scope("fusion_decoder"):
             return self.fusion.decode(enc, f_off)
 
@@ -259,7 +269,8 @@ class TPP(nnx.Module):
         raw = self.latents_to_target(mean_f, z_cur)
         scale = self.target_scale()
         x0 = self.to_tokens(raw / scale)
-        cond = self._condition(self.to_tokens(mean_h), batch, k_mask)
+        # the dropout draw comes from the mask key: the other draws of the step stay as they are
+        cond = self._condition(self.to_tokens(mean_h), batch, k_mask, jax.random.fold_in(k_mask, 1))
         b = x0.shape[0]
         t = jax.random.randint(k_t, (b,), 0, cfg.diffusion.train_steps)
         noise = prng.normal(k_noise, x0.shape)

@@ -52,6 +52,11 @@ class TPPArchitecture:
     # the key prefix of the config that binds it, in error messages (``model.``)
     _where: ClassVar[str] = ""
 
+    # per sample and step, the probability that the actions (and, drawn apart, the RGB frame) are
+    # replaced by their null embeddings in training: trains the embeddings a frozen query without
+    # actions or RGB uses (encode_tactile); 0 = never (those embeddings then stay at their init)
+    condition_dropout: float = 0.0
+
     def __post_init__(self) -> None:
         """Every value checked once, here; one ``ValueError`` lists every problem."""
         for name, cls in (
@@ -119,6 +124,8 @@ class TPPArchitecture:
             p.append(f"{w}pixel_residual needs target 'delta'")
         if self.vae_warmup_steps < 0:
             p.append(f"{w}vae_warmup_steps must be >= 0, got {self.vae_warmup_steps}")
+        if not 0.0 <= self.condition_dropout < 1.0:
+            p.append(f"{w}condition_dropout must be in [0, 1), got {self.condition_dropout}")
         if not 0.0 <= self.target_rms_momentum < 1.0:
             p.append(f"{w}target_rms_momentum must be in [0, 1), got {self.target_rms_momentum}")
         if p:

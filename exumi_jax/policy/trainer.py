@@ -45,13 +45,30 @@ from exumi_jax.engine.step import ModelBinder
 from exumi_jax.models.policy import DiffusionPolicy, PolicyConfig
 from exumi_jax.policy.config import RESUME_KEYS, PolicyTrainConfig
 from exumi_jax.pretraining.config import PretrainConfig
-from exumi_jax.pretraining.model import build_model, checkpoint_step, load_run, restore_ema
+from exumi_jax.pretraining.model import (
+    build_model,
+    checkpoint_step,
+    load_run,
+    restore_ema,
+    run_meta,
+)
 from exumi_jax.sim.tasks import TaskConfig
 
 __all__ = ["run", "load_policy", "LoadedPolicy"]
 
 
 # ------------------------------------------------------------------------------ the model
+def encoder_frame_step(run_dir: str, cfg: PretrainConfig, control_hz: float) -> int:
+    """How many frames of the encoder's pretraining data lie between two policy steps at
+    ``control_hz``: the spacing at which the policy's tactile history must be offered to it
+    (``policy.tactile_frame_step``). Runs that did not record their data's frame rate are taken
+    to have been trained at the policy's rate per tactile step (``pipeline.tactile_stride``)."""
+    fps = run_meta(run_dir).get("frame_rate")
+    if not fps:
+        return cfg.pipeline.tactile_stride
+    return max(1, round(fps / control_hz))
+
+
 def _encoder(run_dir: str, method: str, resolution: int) -> tuple[nnx.Module, dict, int]:
     """``(frozen encoder, its pretraining config, its checkpoint step)`` of a pretraining run."""
     model, _, cfg = load_run(run_dir)
@@ -70,10 +87,13 @@ def _feature_dim(encoder: nnx.Module, resolution: int) -> int:
     return int(jax.eval_shape(lambda h: encoder.encode_tactile(h), x).shape[-1])
 
 
-def policy_config(cfg: PolicyTrainConfig, image_size: int, tactile_dim: int) -> PolicyConfig:
+def policy_config(
+    cfg: PolicyTrainConfig, image_size: int, tactile_dim: int, frame_step: int = 0
+) -> PolicyConfig:
     mode = {"none": "none", "direct": "direct"}.get(cfg.tactile, "frozen")
     return replace(cfg.policy, image_size=image_size, tactile=mode,
-                   tactile_dim=tactile_dim if mode == "frozen" else 0)  # fmt: skip
+                   tactile_dim=tactile_dim if mode == "frozen" else 0,
+                   tactile_frame_step=frame_step if cfg.tactile == "tpp" else 0)  # fmt: skip
 
 
 def build_policy(pcfg: PolicyConfig, encoder: nnx.Module | None, seed: int) -> DiffusionPolicy:
@@ -141,7 +161,13 @@ def run(
             cfg.encoder_checkpoint, cfg.tactile, env_cfg.tactile_resolution
         )
         tactile_dim = _feature_dim(encoder, env_cfg.tactile_resolution)
-    pcfg = policy_config(cfg, env_cfg.rgb_resolution, tactile_dim)
+    frame_step = 0
+    if cfg.tactile == "tpp":  # BYOL reads single frames: offsets mean nothing to it
+        enc_cfg = to_dataclass(encoder_cfg, PretrainConfig)
+        frame_step = encoder_frame_step(cfg.encoder_checkpoint, enc_cfg, env_cfg.control_hz)
+        print(f"the frozen TPP encoder reads the tactile history at offsets "
+              f"{[frame_step * k for k in range(-3, 1)]} of its frames")  # fmt: skip
+    pcfg = policy_config(cfg, env_cfg.rgb_resolution, tactile_dim, frame_step)
     info = source.info("train")
     print(
         f"{demos}: {info['episodes']} train / {len(source.splits['val'])} val episodes, "

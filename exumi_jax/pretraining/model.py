@@ -38,6 +38,7 @@ __all__ = [
     "load_vae_params",
     "model_with_params",
     "checkpoint_step",
+    "run_meta",
     "load_run",
 ]
 
@@ -106,6 +107,18 @@ def checkpoint_step(run_dir: str | Path, step: int | None = None) -> int:
     if step not in steps:
         raise FileNotFoundError(f"{run_dir}: no checkpoint at step {step} (have {steps})")
     return step
+
+
+def run_meta(run_dir: str | Path, step: int | None = None) -> dict:
+    """The JSON meta a checkpoint of ``run_dir`` recorded (config, statistics, ...), without
+    restoring its state."""
+    ckpt_dir = Path(run_dir).resolve() / "checkpoints"
+    step = checkpoint_step(run_dir, step)
+    manager = ocp.CheckpointManager(ckpt_dir, options=ocp.CheckpointManagerOptions(create=False))
+    try:
+        return manager.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
+    finally:
+        manager.close()
 
 
 def restore_ema(

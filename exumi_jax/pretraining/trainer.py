@@ -79,6 +79,8 @@ def _data(cfg: PretrainConfig, data_path: Path, n_dev: int) -> loop.Data:
         val_loader=val_loader,
         meta={
             "action_stats": info["action_stats"],
+            # the unit of frame_indices: what a policy needs to query the encoder at its rate
+            "frame_rate": float(source.store.attrs.get("fps", 0.0)) or None,
             "pipeline": {k: v for k, v in info.items() if k != "action_stats"},
         },
         out={"acceptance_rate": info["acceptance_rate"]},
