@@ -27,7 +27,7 @@ DATASET_ENTRIES = frozenset({".zattrs", ".zgroup", ".zmetadata", "data", "meta"}
 # new output being written) and ``.<name>.old-<pid>-<token>`` (the old one moved aside while the
 # new one is renamed in); ``replaced`` is the name earlier artifact exports used for the latter
 LEFTOVER = re.compile(
-    r"^\.(?P<name>.+)\.(?P<what>partial|old|replaced)-(?P<pid>\d+)(?:-[0-9a-f]+)?(?P<zip>\.zip)?$"
+    r"^\.(?P<name>.+)\.(?P<what>partial|old|replaced)-(?P<pid>\d+)(?:-[0-9a-f]+)?(?:\.zip)?$"
 )
 
 

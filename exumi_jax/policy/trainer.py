@@ -69,8 +69,12 @@ def encoder_frame_step(run_dir: str, cfg: PretrainConfig, control_hz: float) -> 
     return max(1, round(fps / control_hz))
 
 
-def _encoder(run_dir: str, method: str, resolution: int) -> tuple[nnx.Module, dict, int]:
-    """``(frozen encoder, its pretraining config, its checkpoint step)`` of a pretraining run."""
+def _encoder(
+    run_dir: str, method: str, resolution: int, control_hz: float
+) -> tuple[nnx.Module, dict, int, int]:
+    """``(frozen encoder, its pretraining config, its checkpoint step, its frame step)`` of a
+    pretraining run (the frame step: :func:`encoder_frame_step`; 0 for BYOL, which reads
+    single frames)."""
     model, _, cfg = load_run(run_dir)
     if cfg.method != method:
         raise ValueError(f"tactile={method} but {run_dir} is a method={cfg.method} run")
@@ -79,7 +83,8 @@ def _encoder(run_dir: str, method: str, resolution: int) -> tuple[nnx.Module, di
             f"{run_dir} encodes {cfg.model.resolution} px tactile frames, the demonstrations "
             f"have {resolution} px: collect them with env.tactile_resolution={cfg.model.resolution}"
         )
-    return model, loop.jsonable(asdict(cfg)), checkpoint_step(run_dir)
+    step = encoder_frame_step(run_dir, cfg, control_hz) if method == "tpp" else 0
+    return model, loop.jsonable(asdict(cfg)), checkpoint_step(run_dir), step
 
 
 def _feature_dim(encoder: nnx.Module, resolution: int) -> int:
@@ -93,7 +98,7 @@ def policy_config(
     mode = {"none": "none", "direct": "direct"}.get(cfg.tactile, "frozen")
     return replace(cfg.policy, image_size=image_size, tactile=mode,
                    tactile_dim=tactile_dim if mode == "frozen" else 0,
-                   tactile_frame_step=frame_step if cfg.tactile == "tpp" else 0)  # fmt: skip
+                   tactile_frame_step=frame_step)  # fmt: skip
 
 
 def build_policy(pcfg: PolicyConfig, encoder: nnx.Module | None, seed: int) -> DiffusionPolicy:
@@ -154,17 +159,14 @@ def run(
     if attrs.get("task") != cfg.task:
         raise ValueError(f"{demos} holds demonstrations of {attrs.get('task')!r}, not {cfg.task!r}")
     env_cfg = TaskConfig(**attrs["task_config"])
-    encoder, encoder_cfg, encoder_step = None, None, None
+    encoder, encoder_cfg, encoder_step, frame_step = None, None, None, 0
     tactile_dim = 0
     if cfg.tactile in ("tpp", "byol"):
-        encoder, encoder_cfg, encoder_step = _encoder(
-            cfg.encoder_checkpoint, cfg.tactile, env_cfg.tactile_resolution
+        encoder, encoder_cfg, encoder_step, frame_step = _encoder(
+            cfg.encoder_checkpoint, cfg.tactile, env_cfg.tactile_resolution, env_cfg.control_hz
         )
         tactile_dim = _feature_dim(encoder, env_cfg.tactile_resolution)
-    frame_step = 0
-    if cfg.tactile == "tpp":  # BYOL reads single frames: offsets mean nothing to it
-        enc_cfg = to_dataclass(encoder_cfg, PretrainConfig)
-        frame_step = encoder_frame_step(cfg.encoder_checkpoint, enc_cfg, env_cfg.control_hz)
+    if frame_step:
         print(f"the frozen TPP encoder reads the tactile history at offsets "
               f"{[frame_step * k for k in range(-3, 1)]} of its frames")  # fmt: skip
     pcfg = policy_config(cfg, env_cfg.rgb_resolution, tactile_dim, frame_step)
