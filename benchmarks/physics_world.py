@@ -23,9 +23,10 @@ from pathlib import Path  # noqa: E402
 import numpy as np  # noqa: E402
 
 from exumi_jax.sim.physics.contacts import pad_contacts  # noqa: E402
+from exumi_jax.sim.physics.drawing import drawn  # noqa: E402
 from exumi_jax.sim.physics.scene import ObjectSpec  # noqa: E402
 from exumi_jax.sim.physics.world import World  # noqa: E402
-from exumi_jax.sim.scene import WristCamera, sample_object, tcp_rotation  # noqa: E402
+from exumi_jax.sim.scene import WristCamera, tcp_rotation  # noqa: E402
 from exumi_jax.sim.synthetic import EpisodeRenderer, SyntheticConfig  # noqa: E402
 
 DT = 0.1  # s, 10 Hz control
@@ -75,7 +76,6 @@ def main() -> None:
     world.reset(0, OBJECTS, tcp_pos=(0.0, 0.0, 0.08), width=0.05)
     tactile = {r: EpisodeRenderer(SyntheticConfig(resolution=r)) for r in (32, 224)}
     cameras = {s: WristCamera((s, s)) for s in (64, 224)}
-    drawn = sample_object(np.random.default_rng(0), "box_edge")
     rng = np.random.default_rng(1)
     parts = ["physics", "contacts", "tactile 32", "tactile 224"]
     parts += ["mujoco camera 64", "mujoco camera 224", "scene.py camera 64", "scene.py camera 224"]
@@ -95,9 +95,11 @@ def main() -> None:
             world.camera(s)
             t.append(time.perf_counter())
         tcp_pos, tcp_rot = world.tcp_pose()
-        box_pos, box_rot = world.object_pose("obj0")
+        (obj, obj_pos, obj_rot), extras = drawn(world)
         for s in (64, 224):
-            cameras[s].render(tcp_pos, tcp_rot, world.width, drawn, box_pos, box_rot, rng)
+            cameras[s].render(
+                tcp_pos, tcp_rot, world.width, obj, obj_pos, obj_rot, rng, extras=extras
+            )
             t.append(time.perf_counter())
         if k >= 5:
             touching += any(p.points for p in pads)

@@ -1,4 +1,4 @@
-# python -m experiments.train_policy task=pull_drawer|peg_in_hole|put_ball
+# python -m experiments.train_policy task=pull_drawer|peg_in_hole|put_ball|open_bottle
 #   tactile=none|direct|byol|tpp [encoder_checkpoint=RUN_DIR] [policy.tactile.features=F]
 #   [policy.tactile.readout=R] [run_dir=D] [trainer.max_steps=N]
 # python -m experiments.train_policy dataset=PATH.zarr[.zip] tactile=... (a recorded dataset)

@@ -71,7 +71,7 @@ def main() -> None:
     from exumi_jax.sim.tasks import TaskConfig, make_task  # the stand-in for the robot
 
     p = policy.manifest["policy"]
-    env = make_task(p["task"], TaskConfig(**p["env"]))
+    env = make_task(p["task"], TaskConfig.from_record(p["env"], f"{args.artifact} (manifest)"))
     print(f"{policy}: {p['task']}, touch {p['tactile']}, {p['control_hz']:g} Hz, executes "
           f"{policy.action_execute} of {p['action_horizon']} actions per plan")  # fmt: skip
     results = []

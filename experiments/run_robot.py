@@ -139,7 +139,7 @@ def run(cfg: RunRobotConfig) -> dict:
               f"on the simulated {task} (its successes say nothing of the policy)")  # fmt: skip
     elif task != p["task"]:
         raise ValueError(f"{cfg.artifact} was trained on {p['task']!r}, not {task!r}")
-    env = make_task(task, TaskConfig(**p["env"]))
+    env = make_task(task, TaskConfig.from_record(p["env"], f"{cfg.artifact} (manifest policy.env)"))
     clock, robot, sensors = sim_rig(env, cfg.seed, cfg.sim_latency.given())
     loop = deploy.DeployLoop(
         policy, robot, sensors, clock=clock, sleep=clock.sleep, control_hz=cfg.control_hz,

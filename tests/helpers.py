@@ -1,5 +1,6 @@
 """Helpers shared by several test files (not a test file): the tiny TPP shapes of the tests
-that train, and a dataset folder made read-only with a digest of its bytes."""
+that train, a dataset folder made read-only with a digest of its bytes, and the simulated
+tasks' env maker and episode runner."""
 
 from __future__ import annotations
 
@@ -118,8 +119,9 @@ def notebook_outputs(nb) -> tuple[str, int]:
 
 
 def physics_env(cls, cfg):
-    """A MuJoCo task env of class ``cls`` (``sim/tasks/*_physics.py``), reset once; with the
-    ``scene.py`` camera where MuJoCo cannot render (no OpenGL)."""
+    """A task env of class ``cls`` (a :class:`~exumi_jax.sim.tasks.physics_env.PhysicsTaskEnv`,
+    e.g. ``TASKS[name][0]``), reset once; with the ``scene.py`` camera where MuJoCo cannot
+    render (no OpenGL)."""
     env = cls(cfg)
     try:
         env.reset(0)

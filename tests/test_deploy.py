@@ -56,7 +56,8 @@ def recorded(artifact):
         frames.append(obs)
         actions.append(ctrl(obs)[0])
         obs, done, _ = env.step(actions[-1][None])
-        assert not done
+        if done:  # an untrained policy can end an episode early: go on in the next one
+            obs = env.reset(SEED + len(frames))
     return frames, np.stack(actions)
 
 

@@ -99,7 +99,7 @@ def test_resize_to_model_resolution(play):
 def test_actions_are_relative_to_the_current_frame(play):
     ds = open_dataset(play)
     turned = 0
-    for s in chunk_dataset(play, seed=0, normalize_actions=False, samples_per_epoch=8):
+    for s in chunk_dataset(play, seed=0, normalize_actions=False, samples_per_epoch=32):
         act, cur = s["actions"], int(s["frame_indices"][3] - s["start"])
         e0 = ds.episode_bounds(int(s["episode"]))[0]
         rows = slice(e0 + int(s["start"]), e0 + int(s["start"]) + len(act))  # action_stride 1
@@ -132,7 +132,7 @@ def test_action_stats_saved_and_applied(play):
     mean, std = np.asarray(info["action_stats"]["mean"]), np.asarray(info["action_stats"]["std"])
     np.testing.assert_allclose(norm, (raw - mean) / std, rtol=1e-5, atol=1e-5)
     assert np.all(mean[3:9] == 0) and np.all(std[3:9] == 1)
-    # by hand: every chunk of every train episode (339 < 512 samples, so all of them), position
+    # by hand: every chunk of every train episode (394 < 512 samples, so all of them), position
     # and width statistics; rot6d stays (0, 1)
     ds = open_dataset(play)
     split = split_episodes(ds.num_episodes, 0)
@@ -143,7 +143,7 @@ def test_action_stats_saved_and_applied(play):
         return a.mean(0), a.std(0)
 
     train_mean, train_std = stats(split["train"])
-    assert sum(len(by_ep[e]) for e in split["train"]) == 339 * 22
+    assert sum(len(by_ep[e]) for e in split["train"]) == 394 * 22
     np.testing.assert_allclose(mean[[0, 1, 2, 9]], train_mean, rtol=1e-4, atol=1e-7)
     np.testing.assert_allclose(std[[0, 1, 2, 9]], train_std, rtol=1e-4, atol=1e-7)
     for eps in (range(ds.num_episodes), split["val"]):  # which differ: not all episodes', not val's

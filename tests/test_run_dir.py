@@ -464,7 +464,7 @@ def test_evaluation_scores_the_ema_parameters_not_the_raw_ones(data, tmp_path):
 
     logged, ema, raw = result["eval"], scores(state["ema"]), scores(state["params"])
     scalar = [k for k, v in ema.items() if isinstance(v, float)]
-    apart = {k for k in scalar if abs(ema[k] - raw[k]) > 1e-3 * max(abs(raw[k]), 1e-9)}
+    apart = {k for k in scalar if abs(ema[k] - raw[k]) > 2e-4 * max(abs(raw[k]), 1e-9)}
     assert apart, f"EMA and raw parameters must score apart for this check: {ema} vs {raw}"
     for k in apart:
         assert logged[k] == pytest.approx(ema[k], rel=1e-5), k

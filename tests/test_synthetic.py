@@ -1,4 +1,5 @@
-"""The synthetic play-data generator: physics-driven contact, labels, modes, determinism."""
+"""The synthetic play-data generator on MuJoCo: contact from the physics, slip, labels, modes,
+determinism."""
 
 import hashlib
 import os
@@ -11,8 +12,10 @@ import pytest
 
 from exumi_jax.data.store import open_dataset
 from exumi_jax.data.tactile import active_share
-from exumi_jax.sim.play import PlaySimulator
-from exumi_jax.sim.scene import OBJECT_KINDS, sample_object
+from exumi_jax.sim.physics.contacts import pad_contacts
+from exumi_jax.sim.physics.objects import OBJECT_KINDS
+from exumi_jax.sim.physics.play import OBJECT_NAME, PLAY_KINDS, PlayScript, sample_play_object
+from exumi_jax.sim.physics.scene import PAD_FRICTION
 from exumi_jax.sim.synthetic import EpisodeRenderer, SyntheticConfig, generate_dataset
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -93,96 +96,99 @@ def test_active_label_agrees_with_the_stored_tactile_image(tiny_dataset, tiny_cf
     )
 
 
+def _frames(kind, seed, duration=4.0, script=None):
+    """``(PlayFrame, left PadContact, right PadContact)`` per frame of a MuJoCo play episode of
+    ``kind`` (or of ``script(play)``'s primitives), with the object's spec."""
+    r = EpisodeRenderer(SyntheticConfig(resolution=16, seed=seed))
+    rng = np.random.default_rng(seed)
+    obj = sample_play_object(rng, kind)
+    play = PlayScript(r.world, obj, rng, duration=duration)
+    if script is not None:
+        play.start()
+    frames = play.run() if script is None else script(play)
+    rows = [(f, *pad_contacts(r.world, (r.left, r.right))) for f in frames]
+    return rows, obj, r.world
+
+
+def _touching(pad) -> bool:
+    return pad.points > 0 and pad.state.normal_n > 0.05
+
+
 def test_contact_follows_actions_closing_starts_opening_ends():
-    """Contact begins only after the width drops below the object, ends after it opens."""
-    for seed in range(3):
-        rng = np.random.default_rng(seed)
-        obj = sample_object(rng, "sphere")
-        frames = list(PlaySimulator(obj, rng, duration=3.0).run())
-        both = np.array(
-            [fs.contacts[0] is not None and fs.contacts[1] is not None for fs in frames]
-        )
-        width = np.array([fs.width for fs in frames])
-        # the play really grasps: a run of two-pad contact, and free frames around it
-        assert both.sum() >= 10 and (~both).sum() >= 10, (seed, both.sum())
-        # both pads touching means the fingers are closer than the object is wide
-        assert np.all(width[both] < 2 * obj.half_width)
-        assert not np.any(both[width > 2 * obj.half_width + 1e-4])
-        # contact starts as the gripper closes (grasp) and ends as it opens (release)
+    """Two-pad contact (MuJoCo's, not a script's) begins only while the fingers close on the
+    object and ends only while they open."""
+    for kind, seed in (("sphere", 0), ("cylinder", 1), ("box", 2)):
+        rows, obj, _ = _frames(kind, seed)
+        both = np.array([_touching(left) and _touching(right) for _, left, right in rows])
+        width = np.array([f.width for f, _, _ in rows])
+        names = [f.primitive for f, _, _ in rows]
+        assert both.sum() >= 10 and (~both).sum() >= 10, (kind, both.sum())
         starts = np.flatnonzero(both[1:] & ~both[:-1]) + 1
         ends = np.flatnonzero(~both[1:] & both[:-1]) + 1
-        assert len(starts) >= 1 and len(ends) >= 1
-        assert np.all(width[starts] < width[starts - 1])
-        assert np.all(width[ends] > width[ends - 1])
-        assert {frames[i].primitive for i in starts} == {"grasp"}
-        assert {frames[i].primitive for i in ends} == {"release"}
+        assert len(starts) >= 1 and len(ends) >= 1, kind
+        assert {names[i] for i in starts} <= {"grasp", "squeeze"}, kind
+        assert {names[i] for i in ends} <= {"release"}, kind
+        assert np.all(width[starts] <= width[starts - 1]), kind
+        assert np.all(width[ends] >= width[ends - 1]), kind
+        # nothing touches before the first grasp, while the fingers are open wider than it
+        assert not both[: starts[0]].any()
 
 
-def test_left_and_right_see_mirrored_contacts():
-    rng = np.random.default_rng(2)
-    obj = sample_object(rng, "cylinder")
-    sim = PlaySimulator(obj, rng, duration=3.0)
-    seen = 0
-    for fs in sim.run():
-        left, right = fs.contacts
-        if left is not None and right is not None:
-            seen += 1
-            assert left.center_mm[0] == pytest.approx(-right.center_mm[0])
-            assert left.center_mm[1] == pytest.approx(right.center_mm[1])
-            assert np.cos(left.angle_rad) == pytest.approx(-np.cos(right.angle_rad))
-            assert left.penetration_mm == pytest.approx(right.penetration_mm)
-    assert seen > 10
-
-
-def test_every_object_kind_gets_touched():
+def test_every_object_kind_gets_touched_and_labelled():
     cfg = SyntheticConfig(resolution=16, episode_seconds=3.0, seed=1)
-    for kind in OBJECT_KINDS:
+    for kind in PLAY_KINDS:
         cfg.objects = [kind]
         ep = EpisodeRenderer(cfg).episode(0)
         assert ep["sim_active"].mean() > 0.2, kind
         assert np.all(ep["sim_object_id"] == OBJECT_KINDS.index(kind))
 
 
-def _run_primitives(kind, seed, names):
-    """Step a simulator through named primitives, feeding the gel model's state back."""
-    cfg = SyntheticConfig(resolution=24, seed=seed)
+def _lift_and_hold(play):
+    yield from play.approach()
+    yield from play.grasp("firm")
+    up = play.pos + np.array([0.0, 0.0, 0.05])
+    yield from play._go(0.8, "lift", pos=up)
+    yield from play._go(0.6, "hold")
+
+
+def test_lifting_loads_the_pads_with_the_weight_inside_the_friction_cone():
+    rows, obj, world = _frames("box", 3, script=_lift_and_hold)
+    held = [(left, right) for f, left, right in rows if f.primitive == "hold"][-8:]
+    assert world.data.body(OBJECT_NAME).xpos[2] > obj.rest_height() + 0.04  # it came up
+    for left, right in held:
+        # the pads carry the weight (MuJoCo's contact forces) along their u, the TCP's approach
+        # (down) on the left pad and up on the mirrored right one, each inside its friction cone
+        weight = left.state.tangential_n[0] - right.state.tangential_n[0]
+        assert weight == pytest.approx(obj.mass * 9.81, rel=0.1)
+        for p in (left, right):
+            assert np.hypot(*p.state.tangential_n) <= PAD_FRICTION * p.state.normal_n * 1.01
+            assert not p.state.slip
+    approach = [(left, right) for f, left, right in rows if f.primitive == "approach"]
+    assert not any(_touching(p) for pair in approach for p in pair)
+
+
+def _pinch_and_slide(play):
+    yield from play.approach()
+    yield from play.grasp("light")
+    rot = play.world.tcp_pose()[1]
+    yield from play._go(0.6, "slide", pos=play.pos - 0.008 * rot[:, 2])  # up along the knob
+
+
+def test_sliding_the_pads_along_a_fixed_knob_slips_and_holding_it_does_not():
+    rows, obj, _ = _frames("knob", 4, script=_pinch_and_slide)
+    pads = [(f.primitive, left, right) for f, left, right in rows]
+    hold = [a.state.slip or b.state.slip for name, a, b in pads if name == "hold"]
+    slide = [a.state.slip or b.state.slip for name, a, b in pads[-12:] if name == "slide"]
+    assert len(hold) >= 3 and not any(hold[-3:])
+    assert len(slide) >= 8 and np.mean(slide) > 0.7
+
+
+def test_play_data_slips_in_a_tenth_of_its_frames_and_in_most_episodes():
+    cfg = SyntheticConfig(resolution=16, episode_seconds=4.0, seed=0)
     r = EpisodeRenderer(cfg)
-    rng = np.random.default_rng(seed)
-    sim = PlaySimulator(sample_object(rng, kind), rng)
-    noise = np.random.default_rng(0)
-    rows = []
-    for name in names:
-        for fs in getattr(sim, name)():
-            states = [
-                m.render(c, noise)[1]
-                for m, c in ((r.left, fs.contacts[0]), (r.right, fs.contacts[1]))
-            ]
-            sim.feedback(*states)
-            rows.append((fs.primitive, states))
-    return rows, r.left.gel.friction
-
-
-def test_lifting_loads_the_pads_with_gravity_within_friction():
-    rows, mu = _run_primitives("cylinder", 1, ["approach", "grasp", "lift"])
-    lifted = [st for name, st in rows if name == "hold"][-5:]  # holding it up in the air
-    for left, right in lifted:
-        assert left.normal_n > 0 and right.normal_n > 0
-        # gravity pulls the object down: a tangential load on both pads, inside the friction cone
-        ft = np.hypot(*left.tangential_n)
-        assert 0.05 < ft <= mu * left.normal_n + 1e-9
-    before = [st for name, st in rows if name == "approach"]
-    assert all(s.normal_n == 0 for pair in before for s in pair)
-
-
-def test_sliding_the_pads_over_the_object_slips():
-    rows, mu = _run_primitives("cylinder", 2, ["slide"])
-    sliding = [st for name, st in rows if name == "slide" and st[0].normal_n > 0]
-    assert len(sliding) > 5
-    slips = [left.slip for left, _ in sliding]
-    assert np.mean(slips) > 0.5
-    for left, _ in sliding:
-        if left.slip:  # kinetic friction: the tangential force sits on the Coulomb limit
-            assert np.hypot(*left.tangential_n) == pytest.approx(mu * left.normal_n, rel=1e-6)
+    slip = [r.episode(i)["sim_slip"] for i in range(6)]
+    assert np.concatenate(slip).mean() >= 0.1
+    assert sum(s.any() for s in slip) >= 5
 
 
 def test_reference_frames_of_both_pads_are_inactive(tiny_cfg):
@@ -197,6 +203,8 @@ def test_config_validation():
         SyntheticConfig(mode="party")
     with pytest.raises(ValueError, match="objects must be"):
         SyntheticConfig(objects=["sphere", "teapot"])
+    with pytest.raises(ValueError, match="camera must be"):
+        SyntheticConfig(camera="pinhole")
     with pytest.raises(ValueError, match="episodes must be"):
         SyntheticConfig(episodes=0)
 

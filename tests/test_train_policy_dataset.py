@@ -39,7 +39,7 @@ def ours(tmp_path_factory) -> Path:
     session latency a processed recording carries."""
     path = tmp_path_factory.mktemp("ours") / "session.zarr"
     cfg = SyntheticConfig(episodes=4, seed=1, resolution=16, rgb_resolution=48,
-                          episode_seconds=2.0, fps=FPS)  # fmt: skip
+                          episode_seconds=3.0, fps=FPS)  # fmt: skip
     generate_dataset(path, cfg, progress=False)
     with open_dataset(path, "a") as store:
         store.set_attrs(latency_s=MEASURED)

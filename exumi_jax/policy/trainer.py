@@ -248,7 +248,7 @@ def _from_demos(cfg: PolicyTrainConfig) -> _Data:
     attrs = source.attrs
     if attrs.get("task") != cfg.task:
         raise ValueError(f"{demos} holds demonstrations of {attrs.get('task')!r}, not {cfg.task!r}")
-    env_cfg = TaskConfig(**attrs["task_config"])
+    env_cfg = TaskConfig.from_record(attrs["task_config"], f"demos {demos}")
     frozen = _frozen(cfg, env_cfg.tactile_resolution, env_cfg.control_hz)
     return _Data(demos, source, env_cfg, frozen, env_cfg.rgb_resolution)
 
@@ -410,7 +410,7 @@ def load_policy(run_dir: str | Path, step: int | None = None, which: str = "last
         action_stats=ActionNormalizer.from_dict(meta["action_stats"]),
         proprio_stats=ActionNormalizer.from_dict(meta["proprio_stats"]),
         task=meta["config"]["task"],
-        env=TaskConfig(**meta["env"]),
+        env=TaskConfig.from_record(meta["env"], f"policy run {run_dir}"),
         config=json.loads(json.dumps(meta["config"])),
         step=step,
     )

@@ -5,7 +5,8 @@ camera and both 9DTact pads; :class:`SimClock` is the loop's clock. Sleeping adv
 clock, and each control tick it crosses (``k / control_hz`` s) steps the environment once, so
 a loop of minutes runs in the time the renderer takes, deterministically::
 
-    env = make_task("pull_drawer", TaskConfig(**policy.manifest["policy"]["env"]))
+    env_cfg = TaskConfig.from_record(policy.manifest["policy"]["env"], "the artifact")
+    env = make_task("pull_drawer", env_cfg)
     clock, robot, sensors = sim_rig(env, seed=0)
     loop = DeployLoop(policy, robot, sensors, clock=clock, sleep=clock.sleep)
     loop.run(200, seed=0, until=lambda: env.done)

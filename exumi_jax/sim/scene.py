@@ -1,4 +1,8 @@
-"""The synthetic scene: graspable objects and the wrist (GoPro) camera view.
+"""The projective wrist (GoPro) camera, what it draws, and the gripper's frames.
+
+:class:`WristCamera` draws the table, the objects (:class:`SceneObject`: a prism or a disc of
+a colour; :mod:`exumi_jax.sim.physics.drawing` makes them from the MuJoCo world) and the two
+fingers, projected from the TCP pose (OpenCV, no OpenGL).
 
 Frames (docs/design.md units, metres):
 - world / task frame: right-handed, z up, the table is the plane z = 0;
@@ -15,12 +19,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from exumi_jax.sim.sensor_model import Contact
-
-__all__ = [
-    "OBJECT_KINDS", "SceneObject", "sample_object", "WristCamera", "CAMERA_IN_TCP", "tcp_rotation",
-    "pad_contact",
-]  # fmt: skip
+__all__ = ["OBJECT_KINDS", "SceneObject", "WristCamera", "CAMERA_IN_TCP", "tcp_rotation"]
 
 OBJECT_KINDS = ("sphere", "cylinder", "box_edge", "soft_ball", "fabric")
 CAMERA_IN_TCP = np.array([0.0, -0.080, -0.10365])
@@ -59,85 +58,6 @@ class SceneObject:
     table_friction: float
     texture_period_mm: float = 1.2
     yaw: float = 0.0
-
-
-def sample_object(rng: np.random.Generator, kind: str | None = None) -> SceneObject:
-    """Draw an object of ``kind`` (random kind if None) with plausible size, colour and mass."""
-    if kind is None:
-        kind = OBJECT_KINDS[int(rng.integers(len(OBJECT_KINDS)))]
-    if kind not in OBJECT_KINDS:
-        raise ValueError(f"unknown object kind {kind!r}; expected one of {OBJECT_KINDS}")
-    colour = tuple(int(c) for c in rng.integers(30, 230, size=3))
-    common = dict(
-        kind=kind,
-        object_id=OBJECT_KINDS.index(kind),
-        colour=colour,
-        mass=float(rng.uniform(0.05, 0.4)),
-        table_friction=float(rng.uniform(0.3, 0.6)),
-        yaw=float(rng.uniform(-np.pi, np.pi)),
-        compliance=0.0,
-    )
-    if kind == "sphere":
-        r = float(rng.uniform(0.006, 0.025))
-        return SceneObject(
-            half_width=r,
-            rest_height=r,
-            radius_mm=r * 1e3,
-            sensor_angle=0.0,
-            extent=np.array([r, r, r]),
-            **common,
-        )
-    if kind == "cylinder":
-        r = float(rng.uniform(0.008, 0.03))
-        length = float(rng.uniform(0.06, 0.15))
-        # lying on the table, grasped across: its axis runs along the pad rows (+- a little)
-        return SceneObject(
-            half_width=r,
-            rest_height=r,
-            radius_mm=r * 1e3,
-            sensor_angle=float(np.pi / 2 + rng.normal(0, 0.15)),
-            extent=np.array([length / 2, r, r]),
-            **common,
-        )
-    if kind == "box_edge":
-        side = float(rng.uniform(0.025, 0.05))
-        height = float(rng.uniform(0.04, 0.1))
-        # grasped across a diagonal: two vertical edges press into the pads (along z = cols)
-        return SceneObject(
-            half_width=side / np.sqrt(2),
-            rest_height=height / 2,
-            radius_mm=float(rng.uniform(0.4, 1.5)),
-            sensor_angle=float(rng.normal(0, 0.1)),
-            extent=np.array([side / 2, side / 2, height / 2]),
-            **common,
-        )
-    if kind == "soft_ball":
-        r = float(rng.uniform(0.02, 0.04))
-        common["compliance"] = float(rng.uniform(0.5, 0.8))
-        return SceneObject(
-            half_width=r,
-            rest_height=r,
-            radius_mm=r * 1e3,
-            sensor_angle=0.0,
-            extent=np.array([r, r, r]),
-            **common,
-        )
-    thickness = float(rng.uniform(0.004, 0.01))  # fabric: a folded cloth
-    side = float(rng.uniform(0.06, 0.12))
-    return SceneObject(
-        half_width=thickness / 2,
-        rest_height=thickness / 2,
-        radius_mm=float(rng.uniform(30, 60)),
-        sensor_angle=float(rng.uniform(0, np.pi)),
-        extent=np.array([side / 2, side / 2, thickness / 2]),
-        texture_period_mm=float(rng.uniform(0.8, 2.0)),
-        **common,
-    )
-
-
-def _rot_z(a: float) -> np.ndarray:
-    c, s = np.cos(a), np.sin(a)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
 class WristCamera:
@@ -310,11 +230,6 @@ class WristCamera:
                 )
 
 
-def object_rotation(obj: SceneObject) -> np.ndarray:
-    """World rotation ``(3, 3)`` of a resting object (its yaw about z)."""
-    return _rot_z(obj.yaw)
-
-
 def tcp_rotation(yaw: float, tilt: float) -> np.ndarray:
     """World rotation of a top-down TCP: approach (z) down, rotated by ``yaw`` about the world
     z axis and tilted by ``tilt`` about its own closing axis (x)."""
@@ -324,40 +239,3 @@ def tcp_rotation(yaw: float, tilt: float) -> np.ndarray:
     ct, st = np.cos(tilt), np.sin(tilt)
     rx = np.array([[1.0, 0, 0], [0, ct, -st], [0, st, ct]])
     return rz @ down @ rx
-
-
-def pad_contact(
-    obj: SceneObject,
-    depth_m: float,
-    r: np.ndarray,
-    side: int,
-    load: np.ndarray,
-    torque: float = 0.0,
-    rel_angle: float = 0.0,
-) -> Contact | None:
-    """The :class:`Contact` ``obj`` makes on one pad, or None when it does not touch it.
-
-    Args:
-      depth_m: how far the object's surface reaches past the undeformed pad, m (<= 0: none).
-      r: ``(3,)`` object centre in the TCP frame, m.
-      side: +1 for the left pad (image u = TCP z), -1 for the mirrored right pad.
-      load: ``(3,)`` tangential load the object puts on this pad, TCP frame, N.
-      torque: about the pad normal, N mm. rel_angle: extra in-plane rotation, rad.
-    """
-    if depth_m <= 0:
-        return None
-    gel_mm = depth_m * 1e3 * (1.0 - obj.compliance)
-    angle = obj.sensor_angle + rel_angle
-    if side < 0:
-        angle = np.pi - angle
-    return Contact(
-        shape=obj.kind,
-        center_mm=(side * r[2] * 1e3, r[1] * 1e3),
-        penetration_mm=float(min(gel_mm, 2.0)),
-        radius_mm=obj.radius_mm,
-        angle_rad=float(angle),
-        compliance=obj.compliance,
-        tangential_n=(float(side * load[2]), float(load[1])),
-        torque_nmm=float(torque),
-        texture_period_mm=obj.texture_period_mm,
-    )

@@ -1,21 +1,30 @@
-"""Synthetic play data: episodes rendered from simulated contact, written to a dataset store.
+"""Synthetic play data: episodes simulated on the MuJoCo world, written to a dataset store.
 
-One episode = one object on the table and a scripted play (or pick-and-place) session with it
-(:mod:`exumi_jax.sim.play`). Each frame renders both 9DTact pads with the physical sensor
-model (:mod:`exumi_jax.sim.sensor_model`) over the real reference frame, turns them into the
+One episode = one object on the table and a scripted play (or mostly free-space) session with
+it (:mod:`exumi_jax.sim.physics.play`), simulated by MuJoCo
+(:mod:`exumi_jax.sim.physics.world`). Each camera frame renders both 9DTact pads with the
+physical sensor model (:mod:`exumi_jax.sim.sensor_model`) over the real reference frame from
+the pads' MuJoCo contacts (:mod:`exumi_jax.sim.physics.contacts`), turns them into the
 3-channel representation, combines left|right into ``tactile_combined`` ``(R, R, 3)``, and
-renders the wrist camera (:mod:`exumi_jax.sim.scene`). Ground-truth labels for probes:
+renders the wrist camera with MuJoCo (plus the camera's pixel noise). Ground-truth labels for
+probes, from MuJoCo's contacts:
 
 | key | shape | meaning |
 |---|---|---|
 | ``sim_normal_force`` | (N, 2) float32 | N, left and right pad |
 | ``sim_tangential_force`` | (N, 2, 2) float32 | N, per pad along its image (u, v) |
 | ``sim_contact_center`` | (N, 2, 2) float32 | normalised pad image (u, v) in [0, 1]; -1 = none |
-| ``sim_slip`` | (N,) bool | either pad slips |
-| ``sim_object_id`` | (N,) int32 | index into ``OBJECT_KINDS`` |
+| ``sim_slip`` | (N,) bool | either pad slips (the object slides over a gel) |
+| ``sim_object_id`` | (N,) int32 | index into the catalogue's ``OBJECT_KINDS`` (attrs ``object_kinds``) |
+| ``sim_active`` | (N,) bool | either pad's image is active |
 
-The same seed gives byte-identical datasets: episode ``i`` draws from
-``np.random.default_rng([seed, i])`` only.
+The pose is the gripper's actual TCP (what the tracker measures) with the tracker's jitter; the
+width is the commanded opening (quantised like the encoder), as in the tasks, so an encoder
+pretrained here reads the same action stream in the tasks.
+
+The same seed gives byte-identical datasets: episode ``i`` draws its script from
+``np.random.default_rng([seed, i])`` and its sensor and camera noise from
+``np.random.default_rng([seed, i, 1])`` only, and MuJoCo is deterministic.
 """
 
 from __future__ import annotations
@@ -32,8 +41,12 @@ from exumi_jax.assets import SENSOR_LEFT
 from exumi_jax.data import tactile
 from exumi_jax.data.replace import staged_output
 from exumi_jax.data.store import create_dataset
-from exumi_jax.sim.play import PlaySimulator
-from exumi_jax.sim.scene import OBJECT_KINDS, WristCamera, sample_object
+from exumi_jax.sim.physics.contacts import pad_contacts
+from exumi_jax.sim.physics.drawing import drawn
+from exumi_jax.sim.physics.objects import OBJECT_KINDS
+from exumi_jax.sim.physics.play import PLAY_KINDS, PlayScript, sample_play_object
+from exumi_jax.sim.physics.world import CAMERA_NOISE, World
+from exumi_jax.sim.scene import WristCamera
 from exumi_jax.sim.sensor_model import Contact, ContactState, SensorModel
 
 __all__ = [
@@ -44,7 +57,8 @@ __all__ = [
     "GENERATOR_VERSION",
 ]
 
-GENERATOR_VERSION = "1"
+CAMERAS = ("scene", "mujoco")
+GENERATOR_VERSION = "2"  # 2: MuJoCo physics
 T0 = 1.7e9  # s, a plausible board-clock epoch for the first frame
 
 
@@ -60,11 +74,15 @@ class SyntheticConfig:
       rgb_resolution: side of ``camera0_rgb``; 0 = same as ``resolution``.
       fps: camera (= tactile) frame rate, Hz.
       episode_seconds: target length of an episode, s (it ends when the last motion ends).
-      objects: object kinds to draw from (subset of ``OBJECT_KINDS``).
+      objects: object kinds to draw from (subset of
+        :data:`~exumi_jax.sim.physics.play.PLAY_KINDS`).
       tactile_scale: ``scale`` of the 3-channel representation.
       pixel_threshold: grey levels for the active-pixel measure.
       share_threshold: share of active pixels (per pad) above which a frame is active.
       calibration: a 9DTact sensor directory; empty = the shipped real sensor.
+      camera: the wrist camera's renderer: ``scene`` (the projective one of
+        :mod:`exumi_jax.sim.scene`, drawing MuJoCo's object poses; the faster at 32 px) or
+        ``mujoco`` (MuJoCo's OpenGL render of the scene).
     """
 
     episodes: int = 8
@@ -74,11 +92,12 @@ class SyntheticConfig:
     rgb_resolution: int = 0
     fps: float = 30.0
     episode_seconds: float = 8.0
-    objects: list[str] = field(default_factory=lambda: list(OBJECT_KINDS))
+    objects: list[str] = field(default_factory=lambda: list(PLAY_KINDS))
     tactile_scale: float = 7.0
     pixel_threshold: float = 10.0
     share_threshold: float = 0.01
     calibration: str = ""
+    camera: str = "scene"
 
     def __post_init__(self) -> None:
         self.objects = list(self.objects)
@@ -95,10 +114,12 @@ class SyntheticConfig:
             problems.append(f"fps must be in [1, 240] Hz, got {self.fps}")
         if self.episode_seconds <= 0:
             problems.append(f"episode_seconds must be > 0, got {self.episode_seconds}")
-        bad = [k for k in self.objects if k not in OBJECT_KINDS]
+        if self.camera not in CAMERAS:
+            problems.append(f"camera must be one of {CAMERAS}, got {self.camera!r}")
+        bad = [k for k in self.objects if k not in PLAY_KINDS]
         if bad or not self.objects:
             problems.append(
-                f"objects must be a non-empty subset of {OBJECT_KINDS}, got {list(self.objects)}"
+                f"objects must be a non-empty subset of {PLAY_KINDS}, got {list(self.objects)}"
             )
         if problems:
             raise ValueError("invalid synthetic config: " + "; ".join(problems))
@@ -110,7 +131,7 @@ class SyntheticConfig:
 
 class EpisodeRenderer:
     """Holds the two sensor models (left: the real calibration, right: its mirror with a small
-    gain difference) and renders episodes at the configured resolution."""
+    gain difference) and the MuJoCo world, and renders episodes at the configured resolution."""
 
     def __init__(self, cfg: SyntheticConfig):
         self.cfg = cfg
@@ -120,6 +141,8 @@ class EpisodeRenderer:
         pad_shape = (cfg.resolution, max(int(round(cfg.resolution * cw / ch)), 1))
         self.left = SensorModel(self.calib, pad_shape, mirror=False, gain=1.0)
         self.right = SensorModel(self.calib, pad_shape, mirror=True, gain=0.97)
+        self.world = World()
+        self.scene_camera: WristCamera | None = None  # the episode's (its table's colours)
 
     def active(self, gray: np.ndarray, model: SensorModel) -> bool:
         share = tactile.active_share(gray, model.reference(), self.cfg.pixel_threshold)
@@ -139,43 +162,45 @@ class EpisodeRenderer:
         res = self.cfg.resolution
         return tactile.combine(reps[0], reps[1], (res, res)), tuple(states), tuple(active)
 
+    def camera(self, width: float, rng: np.random.Generator) -> np.ndarray:
+        """The wrist camera now ``(S, S, 3)`` uint8 (``cfg.camera``'s renderer; the fingers at
+        the commanded ``width`` m where it draws them), with the pixel noise."""
+        if self.cfg.camera == "scene":
+            (obj, pos, rot), extras = drawn(self.world)
+            tcp_pos, tcp_rot = self.world.tcp_pose()
+            return self.scene_camera.render(
+                tcp_pos, tcp_rot, width, obj, pos, rot, rng, extras=extras
+            )
+        img = self.world.camera(self.cfg.rgb_side)
+        noise = rng.standard_normal(img.shape, dtype=np.float32) * np.float32(CAMERA_NOISE)
+        return np.clip(img.astype(np.float32) + noise, 0, 255).astype(np.uint8)
+
     def episode(self, index: int) -> dict[str, np.ndarray]:
         """Episode ``index`` (deterministic for ``(seed, index)``), schema keys + ``sim_*``."""
         cfg = self.cfg
         rng = np.random.default_rng([cfg.seed, index])
         kind = cfg.objects[int(rng.integers(len(cfg.objects)))]
-        obj = sample_object(rng, kind)
-        sim = PlaySimulator(obj, rng, fps=cfg.fps, duration=cfg.episode_seconds, mode=cfg.mode)
-        cam = WristCamera((cfg.rgb_side, cfg.rgb_side), rng=rng)
+        obj = sample_play_object(rng, kind)
+        script = PlayScript(
+            self.world, obj, rng, fps=cfg.fps, duration=cfg.episode_seconds, mode=cfg.mode
+        )
         render_rng = np.random.default_rng([cfg.seed, index, 1])  # sensor / camera noise
-        out: dict[str, list] = {
-            k: []
-            for k in (
-                "camera0_rgb",
-                "tactile_combined",
-                "pos",
-                "rot",
-                "width",
-                "fn",
-                "ft",
-                "cc",
-                "slip",
-                "active",
-            )
-        }
-        for fs in sim.run():
-            combined, states, active = self.tactile(fs.contacts, render_rng)
-            sim.feedback(*states)
+        if cfg.camera == "scene":
+            side = (cfg.rgb_side, cfg.rgb_side)
+            self.scene_camera = WristCamera(side, rng=np.random.default_rng([cfg.seed, index, 2]))
+        keys = ("camera0_rgb", "tactile_combined", "pos", "rot", "width")
+        out: dict[str, list] = {k: [] for k in (*keys, "fn", "ft", "cc", "slip", "active")}
+        for frame in script.run():
+            left, right = pad_contacts(self.world, (self.left, self.right))
+            combined, _, active = self.tactile((left.contacts, right.contacts), render_rng)
+            states = (left.state, right.state)  # MuJoCo's, not the gel model's re-solve
+            pos, rot = self.world.tcp_pose()
             out["active"].extend(active)
             out["tactile_combined"].append(combined)
-            out["camera0_rgb"].append(
-                cam.render(
-                    fs.tcp_pos, fs.tcp_rot, fs.width, obj, fs.obj_pos, fs.obj_rot, render_rng
-                )
-            )
-            out["pos"].append(fs.tcp_pos)
-            out["rot"].append(fs.tcp_rot)
-            out["width"].append(fs.width)
+            out["camera0_rgb"].append(self.camera(frame.width, render_rng))
+            out["pos"].append(pos)
+            out["rot"].append(rot)
+            out["width"].append(frame.width)
             out["fn"].append([s.normal_n for s in states])
             out["ft"].append([s.tangential_n for s in states])
             out["cc"].append([s.center_uv for s in states])
@@ -198,7 +223,7 @@ class EpisodeRenderer:
             "sim_tangential_force": np.asarray(out["ft"], np.float32),
             "sim_contact_center": np.asarray(out["cc"], np.float32),
             "sim_slip": np.asarray(out["slip"], bool),
-            "sim_object_id": np.full(n, obj.object_id, np.int32),
+            "sim_object_id": np.full(n, OBJECT_KINDS.index(obj.kind), np.int32),
             "sim_active": active.any(axis=1),
         }
 

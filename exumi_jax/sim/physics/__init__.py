@@ -8,7 +8,9 @@
   at a control rate from TCP pose and width targets;
 - :mod:`~exumi_jax.sim.physics.contacts`: each pad's contact read from MuJoCo, as the sensor
   model's ``Contact`` and ``ContactState`` (so :class:`~exumi_jax.sim.sensor_model.SensorModel`
-  renders the 9DTact frames from MuJoCo's state).
+  renders the 9DTact frames from MuJoCo's state);
+- :mod:`~exumi_jax.sim.physics.play`: the scripted play the synthetic play data records;
+- :mod:`~exumi_jax.sim.physics.drawing`: the world as the projective wrist camera draws it.
 
 Frames and units follow :mod:`exumi_jax.sim.scene`: metres, seconds, newtons, the world's z up
 with the table at z = 0, the TCP frame x along the closing axis, y down in the wrist image and

@@ -137,20 +137,21 @@ def pad_contacts(
     pads = [m.geom(f"pad_{s}").id for s in PADS]
     hits: list[list[tuple]] = [[], []]
     f6 = np.zeros(6)
-    for i in range(d.ncon):
-        c = d.contact[i]
-        g1, g2 = int(c.geom[0]), int(c.geom[1])
+    con = d.contact
+    pairs = con.geom[: d.ncon]  # (ncon, 2) geom ids: only the pads' contacts are read one by one
+    for i in np.flatnonzero(np.isin(pairs, pads).any(axis=1)).tolist():
+        g1, g2 = int(pairs[i, 0]), int(pairs[i, 1])
+        mujoco.mj_contactForce(m, d, i, f6)
+        frame = con.frame[i].reshape(3, 3)  # rows: normal (geom1 -> geom2), two tangents
+        on_geom2 = f6[:3] @ frame
         for k, pad in enumerate(pads):
             if pad not in (g1, g2):
                 continue
-            mujoco.mj_contactForce(m, d, i, f6)
-            frame = c.frame.reshape(3, 3)  # rows: normal (geom1 -> geom2), two tangents
-            on_geom2 = f6[0] * frame[0] + f6[1] * frame[1] + f6[2] * frame[2]
             other = g2 if pad == g1 else g1
             # the load the object puts on the pad: the reaction of the pad's push on it
             sign = -1.0 if pad == g1 else 1.0
             spin = sign * f6[3] * frame[0]  # torsional friction, about the normal
-            hits[k].append((other, c.pos.copy(), sign * on_geom2, spin, -c.dist, f6[0]))
+            hits[k].append((other, con.pos[i].copy(), sign * on_geom2, spin, -con.dist[i], f6[0]))
     out = []
     for k, side in enumerate(PADS):
         model = models[k] if models is not None else None
@@ -171,6 +172,8 @@ def _pad(m, d, side, pad_geom, hits, compliance, model: SensorModel | None) -> P
     weight = fn / fn.sum() if fn.sum() > 0 else np.full(len(hits), 1.0 / len(hits))
     centre = weight @ pos
     local_force = forces.sum(0) @ rot  # (F_u, F_v, F_w)
+    if local_force[2] <= 0:  # points that press nothing into the gel: no contact, no imprint
+        return PadContact()
     # about w: the points' forces about the centre and their torsional friction
     torque = float((_cross(pos - centre, forces) + spins).sum(0) @ rot[:, 2]) * 1e3
     normal = rot[:, 2]

@@ -20,6 +20,7 @@ in the first control steps (fingers placed inside an object would push it out at
 
 from __future__ import annotations
 
+import os
 from collections.abc import Sequence
 from dataclasses import replace
 
@@ -38,13 +39,42 @@ from exumi_jax.sim.physics.scene import (
 )
 from exumi_jax.sim.scene import tcp_rotation
 
-__all__ = ["World"]
+__all__ = ["World", "CAMERA_NOISE"]
+
+CAMERA_NOISE = 2.0  # grey levels, the wrist camera's per-pixel noise (Gaussian sigma)
 
 
 def _quat(rot: np.ndarray) -> np.ndarray:
     q = np.zeros(4)
     mujoco.mju_mat2Quat(q, np.ascontiguousarray(rot, np.float64).ravel())
     return q
+
+
+MAX_SCENES = 8  # compiled scene structures kept (with their renderers) at once
+
+
+def _arrays(model: mujoco.MjModel) -> list[str]:
+    return [
+        k for k in dir(model) if not k.startswith("_") and isinstance(getattr(model, k), np.ndarray)
+    ]
+
+
+def _structure(model: mujoco.MjModel) -> tuple:
+    """What must match for one compiled model to be copied into another: names and shapes."""
+    return (model.names, tuple((k, getattr(model, k).shape) for k in _arrays(model)))
+
+
+def _copy_model(src: mujoco.MjModel, dst: mujoco.MjModel) -> None:
+    """Every compiled array and statistic of ``src`` into ``dst`` (the same structure)."""
+    for k in _arrays(src):
+        getattr(dst, k)[...] = getattr(src, k)
+    for k in ("center", "extent", "meaninertia", "meanmass", "meansize"):
+        setattr(dst.stat, k, getattr(src.stat, k))
+
+
+def _pop_first(d: dict):
+    k = next(iter(d))
+    return k, d.pop(k)
 
 
 class World:
@@ -63,6 +93,8 @@ class World:
         self.model: mujoco.MjModel | None = None
         self.data: mujoco.MjData | None = None
         self._renderers: dict[int, mujoco.Renderer] = {}
+        # compiled scenes by structure, each with its data and camera renderers (see reset)
+        self._slots: dict[tuple, tuple[mujoco.MjModel, mujoco.MjData, dict]] = {}
 
     # ------------------------------------------------------------------ episode
     def reset(
@@ -77,9 +109,7 @@ class World:
         ``(tcp_pos (3,) m, tcp_rot (3, 3))`` (default top-down) opened to ``width`` m."""
         spec = build_scene(list(objects))
         if spec != self.spec:  # the XML and the objects' specs (compile_scene reads both)
-            self.close()
-            self.model = compile_scene(spec)
-            self.data = mujoco.MjData(self.model)
+            self._load(compile_scene(spec))
             self.spec = spec
         m, d = self.model, self.data
         # geom id -> the object it belongs to (the pads' readers need its compliance)
@@ -102,6 +132,24 @@ class World:
             d.qpos[adr] = width / 2
         d.ctrl[:] = width / 2
         mujoco.mj_forward(m, d)
+
+    def _load(self, model: mujoco.MjModel) -> None:
+        """Make ``model`` the world's. A scene of the same structure as one compiled before (the
+        same bodies, geoms and names: the same object kinds, other sizes, masses or places) is
+        copied into that one's arrays, so its camera renderers (an OpenGL context each, ~0.3 s
+        to create) serve it; the copy is every array MuJoCo compiled, so the result is the
+        compiled model's, bytes for bytes."""
+        key = _structure(model)
+        slot = self._slots.get(key)
+        if slot is None:
+            if len(self._slots) >= MAX_SCENES:  # the oldest goes, with its renderers
+                _, (_, _, renderers) = _pop_first(self._slots)
+                for r in renderers.values():
+                    r.close()
+            slot = self._slots[key] = (model, mujoco.MjData(model), {})
+        else:
+            _copy_model(model, slot[0])
+        self.model, self.data, self._renderers = slot
 
     def set_pad_contact(
         self, name: str, compliance: float | None = None, friction: float | None = None
@@ -164,15 +212,25 @@ class World:
         headless, set ``MUJOCO_GL=egl`` before ``mujoco`` is first imported)."""
         renderer = self._renderers.get(size)
         if renderer is None:
-            renderer = self._renderers[size] = mujoco.Renderer(self.model, size, size)
+            try:
+                renderer = mujoco.Renderer(self.model, size, size)
+            except Exception as e:  # no OpenGL for MuJoCo's backend on this machine
+                gl = os.environ.get("MUJOCO_GL", "")
+                raise RuntimeError(
+                    f"MuJoCo cannot render the wrist camera offscreen (MUJOCO_GL={gl!r}): {e}. "
+                    "Install EGL and Mesa's software OpenGL (Debian: apt-get install libegl1 "
+                    "libgl1-mesa-dri), or set MUJOCO_GL=osmesa with libosmesa6"
+                ) from e
+            self._renderers[size] = renderer
         renderer.update_scene(self.data, camera="wrist")
         return renderer.render()
 
     def close(self) -> None:
-        """Free the camera renderers (their OpenGL contexts)."""
-        for renderer in self._renderers.values():
-            renderer.close()
-        self._renderers.clear()
+        """Free the camera renderers (their OpenGL contexts) of every scene kept."""
+        for _, _, renderers in self._slots.values():
+            for renderer in renderers.values():
+                renderer.close()
+            renderers.clear()
 
     # ------------------------------------------------------------------ state
     def tcp_pose(self) -> tuple[np.ndarray, np.ndarray]:

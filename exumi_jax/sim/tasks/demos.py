@@ -25,7 +25,7 @@ from tqdm import tqdm
 
 from exumi_jax.data.replace import staged_output
 from exumi_jax.data.store import create_dataset
-from exumi_jax.sim.scene import OBJECT_KINDS
+from exumi_jax.sim.physics.objects import OBJECT_KINDS
 from exumi_jax.sim.tasks import TaskConfig, make_expert, make_task
 from exumi_jax.sim.tasks.rollout import episode_arrays, rollout, save_gif
 
@@ -100,7 +100,7 @@ def _attrs(env) -> dict[str, Any]:
         "task": env.name,
         "task_config": asdict(env.cfg),
         "fps": env.cfg.control_hz,
-        "object_kinds": list(OBJECT_KINDS),
+        "object_kinds": list(OBJECT_KINDS),  # sim_object_id indexes the MuJoCo catalogue
         "tactile": {
             "representation": ["grey", "brighter", "darker"],
             "scale": r.cfg.tactile_scale,

@@ -2,7 +2,9 @@
 
 A *controller* is any callable ``obs -> actions (k, 10)`` (absolute, see
 :mod:`exumi_jax.sim.tasks.base`) with a ``reset(seed)`` method; the experts, :class:`RandomController`
-and the learned policy's runner all are.
+and the learned policy's runner all are. One with ``reads_observations = False`` (the experts and
+the random floor: they act on the task's state) is called with None, and an unrecorded episode
+of it renders no observation after the reset (``TaskEnv.step(observe=False)``).
 """
 
 from __future__ import annotations
@@ -41,6 +43,8 @@ class RandomController:
     m per axis), turns it by up to +- ``turn`` rad about a random axis, and sets a uniform
     random width in [0, W_MAX]. Seeded per episode by ``reset(seed)``."""
 
+    reads_observations = False  # it moves from the TCP's commanded state
+
     def __init__(self, env: TaskEnv, step: float = 0.01, turn: float = 0.1, seed: int = 0):
         self.env, self.step, self.turn, self.base_seed = env, step, turn, seed
         self.rng = np.random.default_rng(seed)
@@ -64,13 +68,16 @@ def rollout(
     """Run one episode of ``controller`` from ``env.reset(seed)`` to its end.
 
     Returns the outcome and, with ``record``, every observation (the reset one first).
+    Observations a controller does not read (``reads_observations = False``) are rendered only
+    when recorded; the outcome is the same either way.
     """
     obs = env.reset(seed)
     controller.reset(seed)
+    observe = record or getattr(controller, "reads_observations", True)
     frames = [obs] if record else []
     done, info = False, env.info()
     while not done:
-        obs, done, info = env.step(controller(obs))
+        obs, done, info = env.step(controller(obs if observe else None), observe=observe)
         if record:
             frames.append(obs)
     final = {k: v for k, v in info.items() if k not in ("success", "reason", "steps")}

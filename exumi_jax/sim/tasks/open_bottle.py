@@ -1,4 +1,4 @@
-"""``open_bottle`` on the MuJoCo world: unscrew a cap whose hidden tightness decides the grip.
+"""``open_bottle``: unscrew a cap whose hidden tightness decides the grip.
 
 A bottle stands fixed on the table (the catalogue's ``cap``: a bottle, a neck and the cap on a
 hinge about the bottle's +z axis); the episode starts with the cap held lightly between the
@@ -51,16 +51,15 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-# physics_env first: it picks MuJoCo's headless OpenGL before mujoco is imported
-from exumi_jax.sim.tasks.physics_env import PhysicsTaskEnv  # isort: skip
 from exumi_jax.sim.physics.scene import BOTTLE, NECK, ObjectSpec
 from exumi_jax.sim.scene import OBJECT_KINDS, SceneObject, tcp_rotation
 from exumi_jax.sim.tasks.base import encode_action
+from exumi_jax.sim.tasks.physics_env import PhysicsTaskEnv
 
 if TYPE_CHECKING:
     import mujoco
 
-__all__ = ["OpenBottlePhysics", "OpenBottlePhysicsExpert", "CAPS", "TARGET_RAD", "STROKE_RAD"]
+__all__ = ["OpenBottle", "OpenBottleExpert", "CAPS", "TARGET_RAD", "STROKE_RAD"]
 
 # (friction loss N m, damping N m s / rad) of the cap's hinge
 CAPS = {"loose": (0.03, 0.005), "tight": (0.4, 0.01)}
@@ -85,10 +84,11 @@ def _yaw(rot: np.ndarray) -> float:
     return float(np.arctan2(rot[1, 0], rot[0, 0]))
 
 
-class OpenBottlePhysics(PhysicsTaskEnv):
+class OpenBottle(PhysicsTaskEnv):
     name = "open_bottle"
     default_max_steps = 90
     conditions = {"loose": {"cap": "loose"}, "tight": {"cap": "tight"}}
+    manipulated = CAP
 
     # one compiled scene for every episode: the cap at its largest radius (its bounding volume),
     # the friction and colours zero / neutral; _configure writes the episode's
@@ -197,13 +197,15 @@ class OpenBottlePhysics(PhysicsTaskEnv):
         return {"cap": self.cap, "turned_rad": self.turned, "slipped": self.slipped}
 
 
-class OpenBottlePhysicsExpert:
+class OpenBottleExpert:
     """Scripted expert with privileged slip sensing: turn in strokes of :data:`STROKE_RAD`
     (release, turn back open, re-grasp in between) with the light grip; on slip, squeeze firmly
     and grip firmly from then on. ``blind=True`` never reacts (what a script without touch
     does: one grip for every cap)."""
 
-    def __init__(self, env: OpenBottlePhysics, blind: bool = False):
+    reads_observations = False  # privileged state only
+
+    def __init__(self, env: OpenBottle, blind: bool = False):
         self.env, self.blind = env, blind
         self.reset()
 
