@@ -15,3 +15,4 @@ fps: 30.0
 episode_seconds: 8.0
 overwrite: false
 progress: true
+workers: 0            # processes simulating episodes (same bytes for any number); 0 = one per CPU

@@ -8,6 +8,7 @@ Writes a UMI-style zarr replay buffer at ``out`` and prints a summary. Every key
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 
 from exumi_jax.cli import hydra_entry_point
@@ -21,11 +22,16 @@ class MakeSyntheticConfig(SyntheticConfig):
     out: str = "data/synthetic_play.zarr"
     overwrite: bool = False
     progress: bool = True
+    # processes simulating episodes (the same bytes for any number); 0 = one per CPU
+    workers: int = 0
 
 
 def run(cfg: MakeSyntheticConfig) -> dict:
     gen = SyntheticConfig(**{k: getattr(cfg, k) for k in SyntheticConfig.__dataclass_fields__})
-    summary = generate_dataset(cfg.out, gen, overwrite=cfg.overwrite, progress=cfg.progress)
+    workers = cfg.workers or os.cpu_count() or 1
+    summary = generate_dataset(
+        cfg.out, gen, overwrite=cfg.overwrite, progress=cfg.progress, workers=workers
+    )
     print(f"wrote {summary['path']}")
     print(f"  mode          {summary['mode']}")
     print(f"  episodes      {summary['episodes']}")

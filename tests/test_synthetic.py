@@ -63,7 +63,7 @@ def test_same_seed_byte_identical_other_seed_differs(tmp_path):
     cfg = SyntheticConfig(episodes=2, seed=11, resolution=16, episode_seconds=1.5)
     a, b, c = tmp_path / "a.zarr", tmp_path / "b.zarr", tmp_path / "c.zarr"
     generate_dataset(a, cfg, progress=False)
-    generate_dataset(b, cfg, progress=False)
+    generate_dataset(b, cfg, progress=False, workers=2)  # two processes: the same bytes
     generate_dataset(
         c, SyntheticConfig(episodes=2, seed=12, resolution=16, episode_seconds=1.5), progress=False
     )

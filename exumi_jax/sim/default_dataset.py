@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -61,7 +62,9 @@ def resolve_dataset(cfg: DataConfig, progress: bool = True) -> Path:
     try:  # written to a hidden sibling and renamed into place (data/replace.py)
         # once per generator setting, minutes at the default size: say so before it starts
         with status(f"generating the default dataset ({syn.episodes} episodes) into {path}"):
-            generate_dataset(path, syn, progress=progress)
+            # a process per CPU where there are episodes enough to repay starting them
+            workers = min(os.cpu_count() or 1, max(1, syn.episodes // 16))
+            generate_dataset(path, syn, progress=progress, workers=workers)
     except FileExistsError:
         if not path.exists():
             raise

@@ -29,7 +29,9 @@ The same seed gives byte-identical datasets: episode ``i`` draws its script from
 
 from __future__ import annotations
 
+import multiprocessing
 import os
+from collections.abc import Iterator
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -253,7 +255,11 @@ def generate_episode(cfg: SyntheticConfig, index: int = 0) -> dict[str, np.ndarr
 
 
 def generate_dataset(
-    out: str | os.PathLike, cfg: SyntheticConfig, overwrite: bool = False, progress: bool = True
+    out: str | os.PathLike,
+    cfg: SyntheticConfig,
+    overwrite: bool = False,
+    progress: bool = True,
+    workers: int = 1,
 ) -> dict:
     """Generate ``cfg.episodes`` episodes into a new store at ``out``; returns a summary dict.
 
@@ -261,21 +267,49 @@ def generate_dataset(
     renamed to ``out`` when complete (``overwrite`` replaces only a dataset of ours; see
     :func:`~exumi_jax.data.replace.staged_output`); the summary (frames, active share, slip share,
     objects) is also stored in the dataset attributes.
+
+    ``workers`` > 1 simulates episodes in that many processes (each episode depends on
+    ``(seed, index)`` only, and they are written in index order: the same bytes as one process).
     """
+    if workers < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}")
     out = Path(out)
     with staged_output(out, overwrite=overwrite) as tmp:
-        return _generate(tmp, out, cfg, progress)
+        return _generate(tmp, out, cfg, progress, workers)
 
 
-def _generate(tmp: Path, out: Path, cfg: SyntheticConfig, progress: bool) -> dict:
-    renderer = EpisodeRenderer(cfg)
-    store = create_dataset(tmp, attrs=renderer.attrs())
+_WORKER: EpisodeRenderer | None = None
+
+
+def _worker_init(cfg: SyntheticConfig) -> None:
+    global _WORKER
+    _WORKER = EpisodeRenderer(cfg)
+
+
+def _worker_episode(index: int) -> dict[str, np.ndarray]:
+    return _WORKER.episode(index)
+
+
+def _episodes(cfg: SyntheticConfig, workers: int) -> Iterator[dict[str, np.ndarray]]:
+    """Episodes ``0 .. cfg.episodes - 1`` in order, simulated in ``workers`` processes (spawned:
+    a forked OpenGL or XLA state is not safe to share)."""
+    if workers == 1 or cfg.episodes == 1:
+        renderer = EpisodeRenderer(cfg)
+        for i in range(cfg.episodes):
+            yield renderer.episode(i)
+        return
+    ctx = multiprocessing.get_context("spawn")
+    with ctx.Pool(min(workers, cfg.episodes), _worker_init, (cfg,)) as pool:
+        yield from pool.imap(_worker_episode, range(cfg.episodes))
+
+
+def _generate(tmp: Path, out: Path, cfg: SyntheticConfig, progress: bool, workers: int) -> dict:
+    store = create_dataset(tmp, attrs=EpisodeRenderer(cfg).attrs())
     frames, active, slip, kinds = 0, 0, 0, []
     bar = tqdm(
         total=cfg.episodes, desc=f"synthetic {cfg.mode}", unit="episode", disable=not progress
     )
-    for i in range(cfg.episodes):
-        ep = renderer.episode(i)
+    for ep in _episodes(cfg, workers):
         store.append_episode(ep)
         frames += len(ep["timestamp"])
         active += int(ep["sim_active"].sum())
