@@ -170,7 +170,7 @@ def test_a_ledger_carries_the_table_across_sittings_with_their_own_out(tmp_path,
     run_table(first)
     assert sorted(trained) == ["peg_in_hole_d4_tpp_vae_s0", "peg_in_hole_d4_vision_s0"]
     with open(ledger) as f:
-        assert next(csv.reader(f)) == [*OUTCOME_FIELDS, "train_s", "commit"]
+        assert next(csv.reader(f)) == [*OUTCOME_FIELDS, "train_s", "commit", "world"]
     assert len(read_outcomes(ledger)) == (3 + 2) * 3
     assert all(re.fullmatch(r"[0-9a-f]+(\+changes)?|unknown", r["commit"])
                for r in read_outcomes(ledger))  # fmt: skip
@@ -195,6 +195,21 @@ def test_a_ledger_carries_the_table_across_sittings_with_their_own_out(tmp_path,
         ValueError, match=r"cell \('peg_in_hole', 4, 'vision', 0\) holds episode seeds"
     ):
         run_table(other)
+
+    # a ledger of another world's tasks (rows from before the world column: the hand-written
+    # one's) is refused before anything trains, never paired with this world's outcomes
+    earlier = tmp_path / "earlier.csv"
+    with open(ledger) as f, open(earlier, "w", newline="") as g:
+        rows = list(csv.DictReader(f))
+        w = csv.DictWriter(g, fieldnames=[k for k in rows[0] if k != "world"])
+        w.writeheader()
+        w.writerows({k: v for k, v in r.items() if k != "world"} for r in rows)
+    trained.clear()
+    old = to_dataclass({**base, "out": str(tmp_path / "d"), "seeds": [0], "ledger": str(earlier)},
+                       PolicyTableConfig)  # fmt: skip
+    with pytest.raises(ValueError, match="holds outcomes of the hand-written world"):
+        run_table(old)
+    assert not trained
 
 
 def test_the_table_refuses_an_unknown_arm_naming_the_known_ones():

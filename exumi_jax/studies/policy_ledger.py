@@ -4,9 +4,11 @@ table of a day's compute is filled in sittings of a few hours that do not share 
 
 The file (e.g. ``docs/results/policy_table_outcomes.csv``) has ``outcomes.csv``'s columns
 (:data:`~exumi_jax.studies.policy_table_report.OUTCOME_FIELDS`) plus ``train_s`` (the cell's
-policy training seconds, repeated on each of its rows) and ``commit`` (the checkout that made
-the cell). A cell is (task, demos, arm, training seed); a scripted reference is
-(task, 0, name, -1).
+policy training seconds, repeated on each of its rows), ``commit`` (the checkout that made
+the cell) and ``world`` (the simulator the tasks ran on, :data:`~exumi_jax.sim.tasks.WORLD`;
+rows without it are the earlier hand-written world's). A cell is (task, demos, arm, training
+seed); a scripted reference is (task, 0, name, -1). One ledger holds one world: outcomes of
+another world's tasks are refused, never paired with this one's.
 """
 
 from __future__ import annotations
@@ -20,22 +22,30 @@ from exumi_jax.studies.policy_table_report import OUTCOME_FIELDS, commit, read_o
 
 __all__ = ["LEDGER_FIELDS", "Cell", "Ledger"]
 
-LEDGER_FIELDS = [*OUTCOME_FIELDS, "train_s", "commit"]
+LEDGER_FIELDS = [*OUTCOME_FIELDS, "train_s", "commit", "world"]
+EARLIER_WORLD = "hand-written"  # the world of rows written before the column existed
 Cell = tuple[str, int, str, int]  # (task, demos, arm, training seed); scripted: (task, 0, name, -1)
 
 
 class Ledger:
     """The outcomes of earlier sittings at ``path`` (``""``: none), by cell, in file order; the
-    rows of each cell carry its ``train_s`` and ``commit``."""
+    rows of each cell carry its ``train_s``, ``commit`` and ``world``, which must be ``world``."""
 
-    def __init__(self, path: str) -> None:
+    def __init__(self, path: str, world: str) -> None:
         self.path = Path(path) if path else None
+        self.world = world
         self.cells: dict[Cell, list[dict[str, Any]]] = {}
         if self.path is not None and self.path.is_file():
             try:
                 rows = read_outcomes(self.path)
             except (KeyError, ValueError) as err:
                 raise ValueError(f"ledger {self.path}: not an outcomes file ({err})") from err
+            worlds = sorted({r.get("world") or EARLIER_WORLD for r in rows})
+            if worlds and worlds != [world]:
+                raise ValueError(
+                    f"ledger {self.path}: holds outcomes of the {', '.join(worlds)} world, the "
+                    f"tasks run on the {world} world now: give another ledger= (a new file)"
+                )
             for r in rows:
                 r["train_s"] = float(r.get("train_s") or 0.0)
                 key = (r["task"], r["demos"], r["arm"], r["seed"])
@@ -61,7 +71,9 @@ class Ledger:
         """Record ``cell``'s outcome rows and rewrite the file (staged: a temporary file beside
         it, then an atomic replace)."""
         sha = commit().replace(" with uncommitted changes", "+changes").replace("`", "")
-        self.cells[cell] = [{**r, "train_s": round(train_s, 1), "commit": sha} for r in rows]
+        self.cells[cell] = [
+            {**r, "train_s": round(train_s, 1), "commit": sha, "world": self.world} for r in rows
+        ]
         if self.path is None:
             return
         self.path.parent.mkdir(parents=True, exist_ok=True)

@@ -57,7 +57,7 @@ from exumi_jax.policy.config import PolicyTrainConfig, policy_trainer
 from exumi_jax.pretraining.config import ModelConfig
 from exumi_jax.pretraining.model import checkpoint_step
 from exumi_jax.sim.default_dataset import DataConfig
-from exumi_jax.sim.tasks import TASKS, TaskConfig, make_expert, make_task
+from exumi_jax.sim.tasks import TASKS, WORLD, TaskConfig, make_expert, make_task
 from exumi_jax.sim.tasks.demos import EVAL_SEED, collect_demos, evaluate
 from exumi_jax.sim.tasks.peg_in_hole import CHAMFER
 from exumi_jax.sim.tasks.rollout import RandomController
@@ -363,7 +363,7 @@ def run_table(cfg: PolicyTableConfig) -> list[dict[str, Any]]:
     """Everything of the module docstring; returns the rows of ``results.csv``."""
     out = Path(cfg.out)
     t_start = time.perf_counter()
-    ledger = Ledger(cfg.ledger)
+    ledger = Ledger(cfg.ledger, WORLD)
     episode_seeds = range(cfg.eval_seed, cfg.eval_seed + cfg.episodes)
     labels = {name: a.label for name, a in ARMS.items()}
 

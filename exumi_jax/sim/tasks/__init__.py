@@ -21,7 +21,9 @@ from exumi_jax.sim.tasks.peg_in_hole import PegInHole, PegInHoleExpert
 from exumi_jax.sim.tasks.pull_drawer import PullDrawer, PullDrawerExpert
 from exumi_jax.sim.tasks.put_ball import PutBall, PutBallExpert
 
-__all__ = ["TASKS", "TaskConfig", "TaskEnv", "make_task", "make_expert"]
+WORLD = "mujoco"  # the simulator the tasks run on (recorded with every policy-table outcome)
+
+__all__ = ["TASKS", "WORLD", "TaskConfig", "TaskEnv", "make_task", "make_expert"]
 
 TASKS = {
     "pull_drawer": (PullDrawer, PullDrawerExpert),
