@@ -47,7 +47,7 @@ from exumi_jax.sim.physics.contacts import pad_contacts
 from exumi_jax.sim.physics.drawing import drawn
 from exumi_jax.sim.physics.objects import OBJECT_KINDS
 from exumi_jax.sim.physics.play import PLAY_KINDS, PlayScript, sample_play_object
-from exumi_jax.sim.physics.world import CAMERA_NOISE, World
+from exumi_jax.sim.physics.world import World
 from exumi_jax.sim.scene import WristCamera
 from exumi_jax.sim.sensor_model import Contact, ContactState, SensorModel
 
@@ -173,9 +173,7 @@ class EpisodeRenderer:
             return self.scene_camera.render(
                 tcp_pos, tcp_rot, width, obj, pos, rot, rng, extras=extras
             )
-        img = self.world.camera(self.cfg.rgb_side)
-        noise = rng.standard_normal(img.shape, dtype=np.float32) * np.float32(CAMERA_NOISE)
-        return np.clip(img.astype(np.float32) + noise, 0, 255).astype(np.uint8)
+        return self.world.camera(self.cfg.rgb_side, rng)
 
     def episode(self, index: int) -> dict[str, np.ndarray]:
         """Episode ``index`` (deterministic for ``(seed, index)``), schema keys + ``sim_*``."""

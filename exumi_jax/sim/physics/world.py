@@ -72,11 +72,6 @@ def _copy_model(src: mujoco.MjModel, dst: mujoco.MjModel) -> None:
         setattr(dst.stat, k, getattr(src.stat, k))
 
 
-def _pop_first(d: dict):
-    k = next(iter(d))
-    return k, d.pop(k)
-
-
 class World:
     """The table, the exUMI gripper and a few catalogue objects in MuJoCo.
 
@@ -143,7 +138,7 @@ class World:
         slot = self._slots.get(key)
         if slot is None:
             if len(self._slots) >= MAX_SCENES:  # the oldest goes, with its renderers
-                _, (_, _, renderers) = _pop_first(self._slots)
+                _, _, renderers = self._slots.pop(next(iter(self._slots)))
                 for r in renderers.values():
                     r.close()
             slot = self._slots[key] = (model, mujoco.MjData(model), {})
@@ -207,9 +202,10 @@ class World:
             d.ctrl[:] = (w0 + s * (w1 - w0)) / 2
             mujoco.mj_step(m, d)
 
-    def camera(self, size: int) -> np.ndarray:
+    def camera(self, size: int, rng: np.random.Generator | None = None) -> np.ndarray:
         """The wrist camera's view ``(size, size, 3)`` uint8 RGB, rendered by MuJoCo (OpenGL:
-        headless, set ``MUJOCO_GL=egl`` before ``mujoco`` is first imported)."""
+        headless, set ``MUJOCO_GL=egl`` before ``mujoco`` is first imported); with ``rng``, plus
+        Gaussian pixel noise of :data:`CAMERA_NOISE` grey levels drawn from it."""
         renderer = self._renderers.get(size)
         if renderer is None:
             try:
@@ -223,7 +219,11 @@ class World:
                 ) from e
             self._renderers[size] = renderer
         renderer.update_scene(self.data, camera="wrist")
-        return renderer.render()
+        img = renderer.render()
+        if rng is None:
+            return img
+        noise = rng.standard_normal(img.shape, dtype=np.float32) * np.float32(CAMERA_NOISE)
+        return np.clip(img.astype(np.float32) + noise, 0, 255).astype(np.uint8)
 
     def close(self) -> None:
         """Free the camera renderers (their OpenGL contexts) of every scene kept."""

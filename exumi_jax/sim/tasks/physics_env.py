@@ -182,11 +182,7 @@ class PhysicsTaskEnv(TaskEnv):
                 pos, rot, self.world.width, obj, obj_pos, obj_rot, self.noise,
                 extras=extras, draw_obj=draw_obj,
             )  # fmt: skip
-        img = self.world.camera(self.cfg.rgb_resolution)
-        noisy = img.astype(np.float32) + self.noise.standard_normal(
-            img.shape, dtype=np.float32
-        ) * np.float32(CAMERA_NOISE)
-        return np.clip(noisy, 0, 255).astype(np.uint8)
+        return self.world.camera(self.cfg.rgb_resolution, self.noise)
 
     def _observe(self) -> dict[str, np.ndarray]:
         # the renderer's own states (the gel model's re-solve) are not the labels: MuJoCo's are
