@@ -1,8 +1,8 @@
 """Scripted-expert demonstrations of a simulated tactile task, written as a dataset.
 
-    python -m experiments.collect_demos task=pull_drawer|peg_in_hole|put_ball episodes=150 out=P
+    python -m experiments.collect_demos task=NAME episodes=150 out=P
 
-Writes a store with the schema of every dataset (``camera0_rgb``, ``tactile_combined``, poses,
+``NAME`` is a registered task (a key of :data:`exumi_jax.sim.tasks.TASKS`). Writes a store with the schema of every dataset (``camera0_rgb``, ``tactile_combined``, poses,
 width, ``timestamp`` at 10 Hz, ``sim_*`` labels) holding only the expert's successful episodes;
 its attributes list every seed tried and why a failure was left out. See
 :mod:`exumi_jax.sim.tasks.demos`.

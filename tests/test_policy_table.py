@@ -307,3 +307,19 @@ def test_the_table_runs_end_to_end_once_at_toy_sizes(tmp_path, monkeypatch):
     monkeypatch.setattr(pt, "run", refuse)
     monkeypatch.setattr(tab, "evaluate", refuse)
     assert [r["success_mean"] for r in run_table(cfg)] == [r["success_mean"] for r in rows]
+
+
+def test_every_task_names_its_hidden_condition_and_the_peg_splits_where_a_blind_aim_fails():
+    # the peg goes in by eye when its offset is within the chamfer and the hole's play
+    peg = tab.CONDITIONS["peg_in_hole"]
+    assert tab.PEG_WITHIN == pytest.approx(0.0045)
+    assert [peg({"offset_m": x}) for x in (0.0, -0.0045, 0.0046, -0.008)] == [
+        "within_chamfer", "within_chamfer", "off_chamfer", "off_chamfer"]  # fmt: skip
+    assert set(tab.CONDITIONS) == set(tab.TASKS)
+    for task in ("put_ball", "open_bottle"):
+        env = tab.make_task(task, tab.TaskConfig())
+        got = tab.episode_conditions(task, env, range(6))
+        assert set(got.values()) <= set(type(env).conditions), got
+        for name, hidden in type(env).conditions.items():
+            env.reset(0, **hidden)
+            assert tab.CONDITIONS[task](env.privileged()) == name

@@ -51,9 +51,9 @@ def test_the_balls_episode_edits_are_the_compiled_scenes_physics(env):
     for _ in range(8):  # the squeeze and the start of the lift
         actions.append(expert(None))
         env.step(actions[-1])
-    r = env.ball.half_width
+    r = env.ball_radius
     objects = [
-        ObjectSpec("sphere", (r,), xy=tuple(env.ball_start[:2]), mass=env.ball.mass,
+        ObjectSpec("sphere", (r,), xy=tuple(env.ball_start[:2]), mass=env.ball_mass,
                    compliance=env.compliance, pad_friction=BALL_MU, name=BALL),
         ObjectSpec("cup", (CUP_R, CUP_H / 2), xy=tuple(env.cup_pos[:2]), name=CUP),
     ]  # fmt: skip

@@ -29,35 +29,20 @@ PAD_HALF = (0.0122, 0.0092)  # m, half extent of a 9DTact pad along (z, y) of th
 
 @dataclass
 class SceneObject:
-    """One object on the table.
+    """One object as :class:`WristCamera` draws it; where it is comes with each draw (``pos
+    (3,)`` m, ``rot (3, 3)``, world frame).
 
     Attributes:
-      kind: one of :data:`OBJECT_KINDS` (also the tactile contact shape).
-      object_id: index of ``kind`` in :data:`OBJECT_KINDS` (the ``sim_object_id`` label).
-      half_width: half its extent along the closing axis when grasped, m.
-      rest_height: height of its centre when resting on the table, m.
-      radius_mm: curvature radius the pads feel (edge rounding for a box), mm.
-      sensor_angle: in-plane orientation of an axis / edge / weave on the left pad, rad.
-      extent: ``(3,)`` half extents for drawing (x, y, z of the object frame), m.
-      colour: RGB uint8.
-      mass: kg. compliance: share of the squeeze the object takes (soft ball).
-      table_friction: Coulomb coefficient against the table.
-      texture_period_mm: fabric weave period.
+      kind: one of :data:`OBJECT_KINDS`: ``sphere`` and ``soft_ball`` are drawn as a shaded
+        disc of radius ``extent[0]``; every other kind as the prism of ``extent`` (its ``+z``
+        face lit), ``fabric`` with weave stripes on that face.
+      extent: ``(3,)`` half extents along x, y, z of the object frame, m.
+      colour: RGB, 0-255 each (the lit face; the rest drawn at 60 %).
     """
 
     kind: str
-    object_id: int
-    half_width: float
-    rest_height: float
-    radius_mm: float
-    sensor_angle: float
     extent: np.ndarray
     colour: tuple[int, int, int]
-    mass: float
-    compliance: float
-    table_friction: float
-    texture_period_mm: float = 1.2
-    yaw: float = 0.0
 
 
 class WristCamera:

@@ -59,7 +59,7 @@ from exumi_jax.pretraining.model import checkpoint_step
 from exumi_jax.sim.default_dataset import DataConfig
 from exumi_jax.sim.tasks import TASKS, WORLD, TaskConfig, make_expert, make_task
 from exumi_jax.sim.tasks.demos import EVAL_SEED, collect_demos, evaluate
-from exumi_jax.sim.tasks.peg_in_hole import CHAMFER
+from exumi_jax.sim.tasks.peg_in_hole import CHAMFER, CLEARANCE
 from exumi_jax.sim.tasks.rollout import RandomController
 from exumi_jax.studies.policy_ledger import Ledger
 from exumi_jax.studies.policy_table_report import SCRIPTED, outcome_rows, write_report
@@ -261,10 +261,17 @@ def _check_features(cfg: PolicyTableConfig, encoders: dict[str, str]) -> None:
 
 
 # the per-episode hidden condition of a task, from its privileged state at the reset (the
-# state at the end can differ: a peg guided into the hole moves along the pads)
+# state at the end can differ: a peg guided into the hole moves along the pads). A peg held
+# within the chamfer and the hole's play of the pads' centre goes in when the hand aims by eye
+# at the pads; further off it lands on the plate unless the pads tell where it sits.
+PEG_WITHIN = CHAMFER + CLEARANCE  # m
 CONDITIONS = {
     "pull_drawer": lambda s: str(s["load"]),  # heavy | light
-    "peg_in_hole": lambda s: "within_chamfer" if abs(s["offset_m"]) <= CHAMFER else "off_chamfer",
+    "peg_in_hole": lambda s: (
+        "within_chamfer" if abs(s["offset_m"]) <= PEG_WITHIN else "off_chamfer"
+    ),
+    "put_ball": lambda s: str(s["softness"]),  # soft | firm
+    "open_bottle": lambda s: str(s["cap"]),  # tight | loose
 }
 
 

@@ -4,8 +4,9 @@ and the markdown table (written by :func:`~exumi_jax.studies.policy_table.run_ta
 ``outcomes.csv``: one row per evaluated episode, the columns :data:`OUTCOME_FIELDS`: ``task``,
 ``demos``, ``arm``, ``seed`` (the policy's training seed), ``episode_seed``, ``success`` (0 | 1),
 then ``condition`` (the episode's hidden condition: ``pull_drawer`` ``heavy`` | ``light``,
-``peg_in_hole`` ``within_chamfer`` | ``off_chamfer`` (the grasp offset within the 3 mm chamfer
-or further off); empty for a task without one). The scripted references are the arms
+``peg_in_hole`` ``within_chamfer`` | ``off_chamfer`` (the grasp offset within the chamfer and
+the hole's play, 4.5 mm, or further off), ``put_ball`` ``soft`` | ``firm``, ``open_bottle``
+``tight`` | ``loose``; empty for a task without one). The scripted references are the arms
 ``expert``, ``expert_blind`` and ``random`` with ``demos`` 0 and ``seed`` -1 (they train on
 nothing and are evaluated once).
 

@@ -28,12 +28,7 @@ Drawn = tuple[SceneObject, np.ndarray, np.ndarray]
 
 def _part(kind: str, extent, rgba, pos: np.ndarray, rot: np.ndarray) -> Drawn:
     colour = tuple(int(round(255 * c)) for c in rgba[:3])
-    obj = SceneObject(
-        kind=kind, object_id=0, half_width=0.0, rest_height=0.0, radius_mm=1.0,
-        sensor_angle=0.0, extent=np.asarray(extent, np.float64), colour=colour, mass=0.0,
-        compliance=0.0, table_friction=0.0,
-    )  # fmt: skip
-    return obj, pos, rot
+    return SceneObject(kind=kind, extent=np.asarray(extent, np.float64), colour=colour), pos, rot
 
 
 def _parts(world: World, o: ObjectSpec) -> list[Drawn]:

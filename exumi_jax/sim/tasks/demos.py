@@ -45,7 +45,8 @@ def collect_demos(
     progress: bool = True,
     max_tries: float = 2.0,
 ) -> dict[str, Any]:
-    """Write ``episodes`` successful expert demonstrations of ``task`` to a new store ``out``.
+    """Write ``episodes`` successful expert demonstrations of ``task`` (a key of
+    :data:`~exumi_jax.sim.tasks.TASKS`) to a new store ``out``.
 
     Tries seeds ``seed, seed + 1, ...`` until ``episodes`` succeeded; raises if that needs more
     than ``max_tries * episodes`` seeds (an expert that fails that often is a bug). Returns a

@@ -52,7 +52,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from exumi_jax.sim.physics.scene import BOTTLE, NECK, ObjectSpec
-from exumi_jax.sim.scene import OBJECT_KINDS, SceneObject, tcp_rotation
+from exumi_jax.sim.scene import SceneObject, tcp_rotation
 from exumi_jax.sim.tasks.base import encode_action
 from exumi_jax.sim.tasks.physics_env import PhysicsTaskEnv
 
@@ -104,18 +104,10 @@ class OpenBottle(PhysicsTaskEnv):
         r = float(rng.uniform(*CAP_RADIUS))
         self.cap_radius = r
         cap_rgb, bottle_rgb = (tuple(int(c) for c in rng.integers(40, 220, size=3)) for _ in "cb")
-        cylinder = OBJECT_KINDS.index("cylinder")
-        self.cap_obj = SceneObject(
-            kind="cylinder", object_id=cylinder, half_width=r, rest_height=0.0,
-            radius_mm=r * 1e3, sensor_angle=0.0, extent=np.array([r, r, CAP_HALF]),
-            colour=cap_rgb, mass=CAP_MASS, compliance=0.0, table_friction=0.0,
-        )  # fmt: skip
+        self.cap_obj = SceneObject("cylinder", np.array([r, r, CAP_HALF]), cap_rgb)
         self.bottle = SceneObject(
-            kind="cylinder", object_id=cylinder, half_width=BOTTLE[0], rest_height=BOTTLE[1],
-            radius_mm=BOTTLE[0] * 1e3, sensor_angle=0.0,
-            extent=np.array([BOTTLE[0], BOTTLE[0], BOTTLE[1]]), colour=bottle_rgb,
-            mass=0.0, compliance=0.0, table_friction=0.0,
-        )  # fmt: skip
+            "cylinder", np.array([BOTTLE[0], BOTTLE[0], BOTTLE[1]]), bottle_rgb
+        )
         self.origin = np.array([rng.uniform(-0.05, 0.05), rng.uniform(-0.05, 0.05), 0.0])
         self.cap_centre = self.origin + np.array([0.0, 0.0, 2 * BOTTLE[1] + 2 * NECK + CAP_HALF])
         self.tcp_rot = tcp_rotation(float(rng.uniform(-np.pi / 4, np.pi / 4)), 0.0)

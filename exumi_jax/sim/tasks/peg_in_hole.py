@@ -93,22 +93,12 @@ class PegInHole(PhysicsTaskEnv):
         self.offset_drawn = draw if offset is None else float(offset)
         peg_rgb = tuple(int(c) for c in rng.integers(40, 220, 3))
         grey = int(rng.integers(120, 200))
-        self.peg = SceneObject(
-            kind="cylinder", object_id=1, half_width=PEG_R, rest_height=PEG_LEN / 2,
-            radius_mm=PEG_R * 1e3, sensor_angle=0.0, extent=np.array([PEG_R, PEG_R, PEG_LEN / 2]),
-            colour=peg_rgb, mass=0.02, compliance=0.0, table_friction=0.2,
-        )  # fmt: skip
+        self.peg = SceneObject("cylinder", np.array([PEG_R, PEG_R, PEG_LEN / 2]), peg_rgb)
         self.plate = SceneObject(
-            kind="box_edge", object_id=2, half_width=0.0, rest_height=PLATE[1], radius_mm=1.0,
-            sensor_angle=0.0, extent=np.array([PLATE[0], PLATE[0], PLATE[1]]),
-            colour=(grey, grey, grey - 20), mass=0.0, compliance=0.0, table_friction=0.0,
-        )  # fmt: skip
+            "box_edge", np.array([PLATE[0], PLATE[0], PLATE[1]]), (grey, grey, grey - 20)
+        )
         hole_r = PEG_R + CLEARANCE
-        self.hole_mark = SceneObject(
-            kind="box_edge", object_id=2, half_width=0.0, rest_height=0.0, radius_mm=1.0,
-            sensor_angle=0.0, extent=np.array([hole_r, hole_r, 0.0005]), colour=(20, 20, 25),
-            mass=0.0, compliance=0.0, table_friction=0.0,
-        )  # fmt: skip
+        self.hole_mark = SceneObject("box_edge", np.array([hole_r, hole_r, 0.0005]), (20, 20, 25))
         self.hole = np.array([rng.uniform(-0.04, 0.04), rng.uniform(-0.04, 0.04), PLATE_TOP])
         self.tcp_rot = tcp_rotation(float(rng.uniform(-0.3, 0.3)), 0.0)
         jitter = rng.uniform(-START_JITTER, START_JITTER, 2) / np.sqrt(2)

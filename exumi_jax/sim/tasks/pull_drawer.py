@@ -91,16 +91,8 @@ class PullDrawer(PhysicsTaskEnv):
         r = float(rng.uniform(*KNOB_RADIUS))
         self.knob_radius = r
         knob_rgb, tray_rgb = (tuple(int(c) for c in rng.integers(40, 220, size=3)) for _ in "kt")
-        self.knob = SceneObject(
-            kind="cylinder", object_id=1, half_width=r, rest_height=0.0, radius_mm=r * 1e3,
-            sensor_angle=0.0, extent=np.array([r, r, KNOB_HALF]), colour=knob_rgb,
-            mass=0.0, compliance=0.0, table_friction=0.0,
-        )  # fmt: skip
-        self.tray = SceneObject(
-            kind="box_edge", object_id=2, half_width=0.0, rest_height=TRAY[2], radius_mm=1.0,
-            sensor_angle=0.0, extent=np.array(TRAY), colour=tray_rgb,
-            mass=0.0, compliance=0.0, table_friction=0.0,
-        )  # fmt: skip
+        self.knob = SceneObject("cylinder", np.array([r, r, KNOB_HALF]), knob_rgb)
+        self.tray = SceneObject("box_edge", np.array(TRAY), tray_rgb)
         self.origin = np.array([rng.uniform(-0.05, 0.05), rng.uniform(-0.05, 0.05), LIFT])
         self.tcp_rot = tcp_rotation(float(rng.normal(0.0, 0.1)), 0.0)
         squeeze = float(rng.uniform(*LIGHT_SQUEEZE_MM)) * 1e-3

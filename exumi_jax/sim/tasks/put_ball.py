@@ -48,7 +48,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from exumi_jax.sim.physics.scene import CUP_WALL, GRIP_KP, PAD_STIFFNESS, ObjectSpec
-from exumi_jax.sim.scene import OBJECT_KINDS, SceneObject, tcp_rotation
+from exumi_jax.sim.scene import SceneObject, tcp_rotation
 from exumi_jax.sim.tasks.base import W_MAX, encode_action
 from exumi_jax.sim.tasks.physics_env import PhysicsTaskEnv
 
@@ -114,19 +114,16 @@ class PutBall(PhysicsTaskEnv):
         self.softness = softness
         self.compliance = float(rng.uniform(*SOFTNESS[softness]))
         r = _digits(rng.uniform(*RADIUS))
-        mass = _digits(DENSITY * 4 / 3 * np.pi * r**3)
+        self.ball_radius = r  # m
+        self.ball_mass = _digits(DENSITY * 4 / 3 * np.pi * r**3)  # kg
         self.ball = SceneObject(
-            kind="soft_ball", object_id=OBJECT_KINDS.index("soft_ball"), half_width=r,
-            rest_height=r, radius_mm=r * 1e3, sensor_angle=0.0, extent=np.array([r, r, r]),
-            colour=tuple(int(c) for c in rng.integers(40, 220, 3)),
-            mass=mass, compliance=self.compliance, table_friction=0.5,
-        )  # fmt: skip
+            "soft_ball", np.array([r, r, r]), tuple(int(c) for c in rng.integers(40, 220, 3))
+        )
         self.cup = SceneObject(
-            kind="cylinder", object_id=1, half_width=0.0, rest_height=CUP_H / 2, radius_mm=1.0,
-            sensor_angle=0.0, extent=np.array([CUP_R + CUP_WALL, CUP_R + CUP_WALL, CUP_H / 2]),
-            colour=tuple(int(c) for c in rng.integers(40, 220, 3)), mass=0.0, compliance=0.0,
-            table_friction=0.0,
-        )  # fmt: skip
+            "cylinder",
+            np.array([CUP_R + CUP_WALL, CUP_R + CUP_WALL, CUP_H / 2]),
+            tuple(int(c) for c in rng.integers(40, 220, 3)),
+        )
         self.ball_start = _digits([*rng.uniform(-0.05, 0.05, 2), r])
         ang, dist = rng.uniform(-np.pi, np.pi), rng.uniform(*CUP_DIST)
         self.cup_pos = _digits(
@@ -143,11 +140,11 @@ class PutBall(PhysicsTaskEnv):
         self.let_go_height: float | None = None
 
     def _configure(self, model: mujoco.MjModel, data: mujoco.MjData) -> None:
-        r, ball = self.ball.half_width, model.geom(BALL).id
+        r, ball = self.ball_radius, model.geom(BALL).id
         model.geom_size[ball, 0] = r
         model.geom_rbound[ball] = r  # the collision's bounding sphere and box follow the size
         model.geom_aabb[ball, 3:] = r
-        body, m = model.body(BALL).id, self.ball.mass
+        body, m = model.body(BALL).id, self.ball_mass
         inertia = 0.4 * m * r**2  # a solid sphere
         model.body_subtreemass[0] += m - model.body_mass[body]
         model.body_mass[body] = model.body_subtreemass[body] = m
@@ -179,7 +176,7 @@ class PutBall(PhysicsTaskEnv):
 
     @property
     def weight(self) -> float:
-        return float(self.ball.mass * 9.81)
+        return float(self.ball_mass * 9.81)
 
     def grip_capacity(self) -> float:
         """Tangential load (N) the two pads hold before the ball slips: its friction x normal."""
@@ -187,7 +184,7 @@ class PutBall(PhysicsTaskEnv):
 
     def _sense(self, reset: bool = False) -> None:
         grips = all(self.touching(BALL))
-        p, r = self.ball_pos(), self.ball.half_width
+        p, r = self.ball_pos(), self.ball_radius
         if self.held and not reset:  # slid on the gels: lifted out of the grasp, or dragged
             self.slipped = self.slipped or self.pads[0].state.slip or self.pads[1].state.slip
         if self.held and not grips and not reset:
@@ -206,7 +203,7 @@ class PutBall(PhysicsTaskEnv):
         if self.in_cup:
             return True, "in the cup"
         # outside and down on the table, or come to rest elsewhere (the cup's rim)
-        if self.ball_pos()[2] < self.ball.half_width + 0.002 or self.resting >= 2:
+        if self.ball_pos()[2] < self.ball_radius + 0.002 or self.resting >= 2:
             return False, "slipped out of the grasp" if self.slipped else "dropped outside the cup"
         return None
 
@@ -256,7 +253,7 @@ class PutBallExpert:
 
     def __call__(self, obs: dict[str, np.ndarray] | None) -> np.ndarray:
         env = self.env
-        r = env.ball.half_width
+        r = env.ball_radius
         pos, width = env.tcp_pos.copy(), env.width
         if self.phase == "squeeze":
             compliance = env.compliance if self.assume is None else self.assume
