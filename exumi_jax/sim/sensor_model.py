@@ -26,21 +26,54 @@ in mm from the image centre. All functions are deterministic given the ``numpy``
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
 
-from exumi_jax.data.tactile import TactileCalibration, depth_to_darkening
+from exumi_jax.data.tactile import TactileCalibration
 
 __all__ = ["SHAPES", "Contact", "ContactState", "SensorModel", "GelParams"]
 
 SHAPES = ("sphere", "cylinder", "box_edge", "soft_ball", "fabric")
 
 
-@dataclass
+MEMO = 4  # contacts whose solve a model keeps (a pad's few, for its render to reuse)
+
+
+def _norm(x: np.ndarray) -> float:
+    """``np.linalg.norm`` of a 1-D float64 array, the same way (its dot, then sqrt) at a tenth
+    of the call's cost."""
+    return math.sqrt(x.dot(x))
+
+
+def _clip(x, lo, hi):
+    """``np.clip`` of one number, the same way (NaN and signed zeros included), without the
+    array call's cost."""
+    if x != x:
+        return x
+    x = x if x >= lo else lo
+    return x if (x != x or x <= hi) else hi
+
+
+def _gradient(f: np.ndarray, d0: float, d1: float) -> tuple[np.ndarray, np.ndarray]:
+    """``np.gradient(f, d0, d1)`` of an ``(H, W)`` array (H, W >= 2), the same arithmetic
+    (central differences inside, one-sided at the edges) without its generic set-up."""
+    g0, g1 = np.empty_like(f), np.empty_like(f)
+    g0[1:-1] = (f[2:] - f[:-2]) / (2.0 * d0)
+    g0[0] = (f[1] - f[0]) / d0
+    g0[-1] = (f[-1] - f[-2]) / d0
+    g1[:, 1:-1] = (f[:, 2:] - f[:, :-2]) / (2.0 * d1)
+    g1[:, 0] = (f[:, 1] - f[:, 0]) / d1
+    g1[:, -1] = (f[:, -1] - f[:, -2]) / d1
+    return g0, g1
+
+
+@dataclass(frozen=True)
 class Contact:
-    """An object touching one sensor, in that sensor's image plane.
+    """An object touching one sensor, in that sensor's image plane (immutable: a model keeps
+    the solves of the last few contacts it saw, by identity).
 
     Attributes:
       shape: one of :data:`SHAPES`.
@@ -64,6 +97,12 @@ class Contact:
     torque_nmm: float = 0.0
     texture_period_mm: float = 1.2
     texture_depth_mm: float = 0.4
+
+    def __post_init__(self) -> None:
+        # pairs as tuples of floats, so that nothing a caller keeps can change a contact
+        for name in ("center_mm", "tangential_n"):
+            u, v = getattr(self, name)
+            object.__setattr__(self, name, (float(u), float(v)))
 
 
 @dataclass
@@ -131,19 +170,30 @@ class SensorModel:
         v = (np.arange(h, dtype=np.float32) - (h - 1) / 2) * self.mm_row
         u = (np.arange(w, dtype=np.float32) - (w - 1) / 2) * self.mm_col
         self.vv, self.uu = np.meshgrid(v, u, indexing="ij")
+        self._memo: list[tuple] = []  # (contact, what _solve gave), newest first
+        # depth_to_darkening's interpolation table (the same arithmetic, built once)
+        p2d = np.asarray(self.calib.pixel_to_depth, np.float64)
+        self._dark_xp = np.maximum.accumulate(p2d + np.arange(len(p2d)) * 1e-9)
+        self._dark_fp = np.arange(len(p2d), dtype=np.float64)
 
     # ------------------------------------------------------------------ geometry
     def _profile(self, c: Contact, du: np.ndarray, dv: np.ndarray) -> np.ndarray:
         """Indentation depth (mm) at offsets ``(du, dv)`` mm from the contact centre."""
         pen = c.penetration_mm
-        ca, sa = np.cos(c.angle_rad), np.sin(c.angle_rad)
-        perp = -sa * du + ca * dv  # distance across a cylinder axis / edge / weave
-        along = ca * du + sa * dv
         if c.shape == "sphere":
             r2 = du * du + dv * dv
             prof = c.radius_mm - np.sqrt(np.maximum(c.radius_mm**2 - r2, 0.0))
             prof = np.where(r2 < c.radius_mm**2, prof, np.inf)
             return np.maximum(pen - prof, 0.0)
+        if c.shape == "soft_ball":
+            # The ball flattens: the squeeze is shared between ball and gel, so the gel sees a
+            # wide contact (total squeeze) but only (1 - compliance) of the depth.
+            total = pen / max(1.0 - c.compliance, 1e-3)
+            r2 = du * du + dv * dv
+            cap = np.maximum(total - r2 / (2 * c.radius_mm), 0.0)
+            return pen * np.tanh(cap / pen) if pen > 0 else np.zeros_like(cap)
+        ca, sa = np.cos(c.angle_rad), np.sin(c.angle_rad)
+        perp = -sa * du + ca * dv  # distance across a cylinder axis / edge / weave
         if c.shape == "cylinder":
             p2 = perp * perp
             prof = c.radius_mm - np.sqrt(np.maximum(c.radius_mm**2 - p2, 0.0))
@@ -153,15 +203,9 @@ class SensorModel:
             rho = c.radius_mm  # a 90 degree edge with rounding rho: faces at 45 degrees
             prof = np.sqrt(perp * perp + rho * rho) - rho
             return np.maximum(pen - prof, 0.0)
-        if c.shape == "soft_ball":
-            # The ball flattens: the squeeze is shared between ball and gel, so the gel sees a
-            # wide contact (total squeeze) but only (1 - compliance) of the depth.
-            total = pen / max(1.0 - c.compliance, 1e-3)
-            r2 = du * du + dv * dv
-            cap = np.maximum(total - r2 / (2 * c.radius_mm), 0.0)
-            return pen * np.tanh(cap / pen) if pen > 0 else np.zeros_like(cap)
         if c.shape == "fabric":
             # a gently curved woven patch: weave ridges modulate the depth
+            along = ca * du + sa * dv
             k = 2 * np.pi / c.texture_period_mm
             weave = 0.5 * (np.cos(k * along) * np.cos(k * perp) + 1.0)
             r2 = du * du + dv * dv
@@ -171,34 +215,52 @@ class SensorModel:
 
     # ------------------------------------------------------------------ mechanics
     def solve(self, c: Contact) -> tuple[np.ndarray, ContactState]:
-        """Indentation of the *unsheared* contact and the resulting forces, shear and slip."""
+        """Indentation of the *unsheared* contact ``(H, W)`` mm and the resulting forces, shear
+        and slip. A contact solved again (the pad reader's solve, then the render's)
+        returns the first result: treat the depth map as read-only."""
+        solved = self._solved(c)
+        return solved[0], solved[1]
+
+    def _solved(self, c: Contact) -> tuple:
+        """``(depth (H, W) mm, state, du (H, W) mm, dv (H, W) mm, area mm^2)`` of ``c``, from
+        the memo of the last few contacts solved when ``c`` is one of them."""
+        for entry in self._memo:
+            if entry[0] is c:
+                return entry[1]
+        solved = self._solve(c)
+        self._memo = [(c, solved), *self._memo[: MEMO - 1]]
+        return solved
+
+    def _solve(self, c: Contact) -> tuple:
         du = self.uu - c.center_mm[0]
         dv = self.vv - c.center_mm[1]
         depth = self._profile(c, du, dv)
         area = float(np.count_nonzero(depth > 1e-3)) * self.px_area
-        volume = float(depth.sum()) * self.px_area
+        total = depth.sum()
+        volume = float(total) * self.px_area
         state = ContactState()
         if area <= 0.0:
-            return depth, state
+            return depth, state, du, dv, area
         fn = self.gel.k_normal * volume
         k_t = self.gel.k_shear * area
         ft = np.asarray(c.tangential_n, dtype=np.float64)
         limit = self.gel.friction * fn
         slip = False
-        if np.linalg.norm(ft) > limit:
-            ft = ft / np.linalg.norm(ft) * limit
+        norm = _norm(ft)
+        if norm > limit:
+            ft = ft / norm * limit
             slip = True
         shear = ft / k_t
-        ns = np.linalg.norm(shear)
+        ns = _norm(shear)
         if ns > self.gel.max_shear_mm:
             shear *= self.gel.max_shear_mm / ns
         a_eff = np.sqrt(area / np.pi)
         tau_max = self.gel.friction * fn * (2.0 / 3.0) * a_eff
-        tau = float(np.clip(c.torque_nmm, -tau_max, tau_max))
+        tau = float(_clip(c.torque_nmm, -tau_max, tau_max))
         slip = slip or abs(c.torque_nmm) > tau_max
         twist = tau / (k_t * 0.5 * a_eff**2)
-        twist = float(np.clip(twist, -0.35, 0.35))
-        w = depth / depth.sum()
+        twist = float(_clip(twist, -0.35, 0.35))
+        w = depth / total
         cu = float((self.uu * w).sum())
         cv = float((self.vv * w).sum())
         eu, ev = self.half_extent
@@ -206,14 +268,14 @@ class SensorModel:
             normal_n=fn,
             tangential_n=(float(ft[0]), float(ft[1])),
             center_uv=(
-                float(np.clip((cu + shear[0]) / (2 * eu) + 0.5, 0, 1)),
-                float(np.clip((cv + shear[1]) / (2 * ev) + 0.5, 0, 1)),
+                float(_clip((cu + shear[0]) / (2 * eu) + 0.5, 0.0, 1.0)),
+                float(_clip((cv + shear[1]) / (2 * ev) + 0.5, 0.0, 1.0)),
             ),
             slip=bool(slip),
             shear_mm=(float(shear[0]), float(shear[1])),
             twist_rad=twist,
         )
-        return depth, state
+        return depth, state, du, dv, area
 
     def sheared_depth(self, c: Contact, state: ContactState, depth0: np.ndarray) -> np.ndarray:
         """Depth seen after the gel surface moved by ``w(x) * (shear + twist x (x - c))``.
@@ -225,7 +287,15 @@ class SensorModel:
             return depth0
         du = self.uu - c.center_mm[0]
         dv = self.vv - c.center_mm[1]
-        a_eff = max(np.sqrt(np.count_nonzero(depth0 > 1e-3) * self.px_area / np.pi), 0.5)
+        area = np.count_nonzero(depth0 > 1e-3) * self.px_area
+        return self._sheared(c, state, depth0, du, dv, area)
+
+    def _sheared(self, c, state, depth0, du, dv, area) -> np.ndarray:
+        """:meth:`sheared_depth` given the offsets ``du, dv (H, W)`` mm from the contact centre
+        and the area ``depth0`` covers, mm^2."""
+        if state.shear_mm == (0.0, 0.0) and state.twist_rad == 0.0:
+            return depth0
+        a_eff = max(np.sqrt(area / np.pi), 0.5)
         sig = self.gel.shear_window * a_eff
         win = np.exp(-(du * du + dv * dv) / (2 * sig * sig))
         th = state.twist_rad
@@ -252,12 +322,14 @@ class SensorModel:
     def intensity_change(self, depth: np.ndarray) -> np.ndarray:
         """Grey-level change (negative = darker) caused by an indentation map (mm)."""
         depth = self._blur(depth.astype(np.float32), self.gel.spread_mm)
-        dark = depth_to_darkening(depth, self.calib.pixel_to_depth).astype(np.float32)
+        # depth_to_darkening's lookup with its table built once (the model's __post_init__)
+        dark = np.interp(depth.astype(np.float64), self._dark_xp, self._dark_fp, left=0.0)
+        dark = dark.astype(np.float32)
         wide = self._blur(depth, self.gel.rim_sigma_mm)
         # the displaced gel bulges where nothing presses it (not inside a textured contact)
         free = np.exp(-depth / 0.02)
         bulge = np.maximum(wide - depth, 0.0) * self.gel.rim_gain
-        gv, gu = np.gradient(wide, self.mm_row, self.mm_col)
+        gv, gu = _gradient(wide, self.mm_row, self.mm_col)
         lu, lv = self.gel.light_dir
         slope = -(lu * gu + lv * gv)  # rising toward the light on the far side of the dent
         bulge = (bulge + np.maximum(slope, 0.0) * self.gel.rim_dir_gain) * free
@@ -269,19 +341,19 @@ class SensorModel:
         """One grey frame ``(H, W)`` uint8 and the contact state (of the deepest contact)."""
         if isinstance(contacts, Contact):
             contacts = [contacts]
-        contacts = contacts or []
-        depth = np.zeros(self.shape, np.float32)
         state = ContactState()
-        best = 0.0
-        for c in contacts:
-            d0, st = self.solve(c)
-            if st.normal_n > 0:
-                depth = np.maximum(depth, self.sheared_depth(c, st, d0))
-                if st.normal_n > best:
-                    best, state = st.normal_n, st
         img = self.ref.copy()
-        if np.any(depth > 0):
-            img += self.intensity_change(depth)
+        if contacts:
+            depth = np.zeros(self.shape, np.float32)
+            best = 0.0
+            for c in contacts:
+                d0, st, du, dv, area = self._solved(c)
+                if st.normal_n > 0:
+                    depth = np.maximum(depth, self._sheared(c, st, d0, du, dv, area))
+                    if st.normal_n > best:
+                        best, state = st.normal_n, st
+            if np.any(depth > 0):
+                img += self.intensity_change(depth)
         img += rng.normal(0.0, self.gel.flicker_std)
         img += rng.standard_normal(self.shape, dtype=np.float32) * np.float32(self.gel.noise_std)
         return np.clip(np.rint(img), 0, 255).astype(np.uint8), state

@@ -36,7 +36,7 @@ import numpy as np
 
 from exumi_jax.sim.physics.world import World
 from exumi_jax.sim.scene import PAD_HALF
-from exumi_jax.sim.sensor_model import Contact, ContactState, SensorModel
+from exumi_jax.sim.sensor_model import Contact, ContactState, SensorModel, _clip
 
 __all__ = ["PadContact", "pad_contacts", "SLIP_SPEED", "FLAT_RADIUS_MM", "PADS"]
 
@@ -46,6 +46,7 @@ FLAT_RADIUS_MM = 60.0  # a face pressed flat, as a wide sphere
 EDGE_RADIUS_MM = 1.0  # rounding of a box's or cylinder's edge
 CORNER_RADIUS_MM = 2.0
 FLAT_COS = np.cos(np.deg2rad(10.0))  # a face within 10 degrees of the gel presses flat
+FLAT_SIN = np.sin(np.deg2rad(10.0))  # an axis within 10 degrees of the gel's plane lies in it
 MAX_PENETRATION_MM = 2.0  # the gel's depth
 PATCH_RADIUS = 0.003  # m, a contact patch's radius: turning on the gel at w rad/s slides w r
 
@@ -71,16 +72,48 @@ class PadContact:
     points: int = 0
 
 
+_G = mujoco.mjtGeom
+_SPHERE, _CYLINDER, _BOX = int(_G.mjGEOM_SPHERE), int(_G.mjGEOM_CYLINDER), int(_G.mjGEOM_BOX)
+
+
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """``a x b`` over the last axis of ``(..., 3)`` arrays (``np.cross`` costs 10x more here)."""
-    return np.stack(
-        [
-            a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1],
-            a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2],
-            a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0],
-        ],
-        axis=-1,
-    )
+    """``a x b`` over the last axis of ``(..., 3)`` float64 arrays, C-ordered (the products
+    feed BLAS calls, whose rounding follows the memory order); ``np.cross`` costs 2x more."""
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    x = a1 * b2 - a2 * b1
+    out = np.empty(x.shape + (3,))
+    out[..., 0] = x
+    out[..., 1] = a2 * b0 - a0 * b2
+    out[..., 2] = a0 * b1 - a1 * b0
+    return out
+
+
+def _moment(points: list, about: list, forces: list, spins: list) -> np.ndarray:
+    """``(_cross(points - about, forces) + spins).sum(0)`` (3,) of ``n`` points (lists of
+    ``(3,)`` rows, ``about`` one row), element by element in floats: the same roundings (the
+    column sums from 0.0, row by row, as NumPy's) without ~20 small-array calls."""
+    x0, x1, x2 = about
+    s0 = s1 = s2 = 0.0
+    for (p0, p1, p2), (f0, f1, f2), (t0, t1, t2) in zip(points, forces, spins, strict=True):
+        d0, d1, d2 = p0 - x0, p1 - x1, p2 - x2
+        s0 += (d1 * f2 - d2 * f1) + t0
+        s1 += (d2 * f0 - d0 * f2) + t1
+        s2 += (d0 * f1 - d1 * f0) + t2
+    return np.array([s0, s1, s2])
+
+
+def _vel(m, d, geom: int, points: list) -> tuple[np.ndarray, list]:
+    """:func:`_velocity` with the points' velocities as rows of floats (the same roundings)."""
+    vel = np.zeros(6)  # (angular, linear) at the geom's centre
+    mujoco.mj_objectVelocity(m, d, mujoco.mjtObj.mjOBJ_GEOM, geom, vel, 0)
+    w0, w1, w2, v0, v1, v2 = vel.tolist()
+    x0, x1, x2 = d.geom_xpos[geom].tolist()
+    rows = []
+    for p0, p1, p2 in points:
+        d0, d1, d2 = p0 - x0, p1 - x1, p2 - x2
+        rows.append((v0 + (w1 * d2 - w2 * d1), v1 + (w2 * d0 - w0 * d2), v2 + (w0 * d1 - w1 * d0)))
+    return vel[:3], rows
 
 
 def _velocity(m, d, geom: int, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -98,29 +131,29 @@ def _line_angle(direction: np.ndarray) -> float:
 
 def _shape(m, d, geom: int, rot: np.ndarray, compliance: float) -> tuple[str, float, float]:
     """``(shape, radius_mm, angle_rad)`` of object geom ``geom`` on a pad with axes ``rot``."""
-    gtype = m.geom_type[geom]
-    size = m.geom_size[geom]
+    gtype = int(m.geom_type[geom])
+    if gtype == _SPHERE:
+        return ("soft_ball" if compliance > 0 else "sphere"), m.geom_size[geom, 0] * 1e3, 0.0
+    if gtype != _CYLINDER and gtype != _BOX:
+        return "sphere", FLAT_RADIUS_MM, 0.0  # the table (a plane)
     axes = rot.T @ d.geom_xmat[geom].reshape(3, 3)  # the geom's axes in (u, v, w), columns
-    if gtype == mujoco.mjtGeom.mjGEOM_SPHERE:
-        return ("soft_ball" if compliance > 0 else "sphere"), size[0] * 1e3, 0.0
-    if gtype == mujoco.mjtGeom.mjGEOM_CYLINDER:
+    if gtype == _CYLINDER:
         a = axes[:, 2]
         if abs(a[2]) < 0.5:  # the side: a line along the axis
-            return "cylinder", size[0] * 1e3, _line_angle(a)
+            return "cylinder", m.geom_size[geom, 0] * 1e3, _line_angle(a)
         if abs(a[2]) > FLAT_COS:  # an end face
             return "sphere", FLAT_RADIUS_MM, 0.0
         # the rim: an edge across the axis' projection
         return "box_edge", EDGE_RADIUS_MM, _line_angle(np.array([-a[1], a[0]]))
-    if gtype == mujoco.mjtGeom.mjGEOM_BOX:
-        k = int(np.argmax(np.abs(axes[2])))
-        if abs(axes[2, k]) > FLAT_COS:
-            return "sphere", FLAT_RADIUS_MM, 0.0
-        flat = np.abs(axes[2]) < np.sin(np.deg2rad(10.0))  # axes lying in the gel's plane
-        if flat.any():  # an edge along that axis
-            e = axes[:, int(np.argmax(flat))]
-            return "box_edge", EDGE_RADIUS_MM, _line_angle(e)
-        return "sphere", CORNER_RADIUS_MM, 0.0
-    return "sphere", FLAT_RADIUS_MM, 0.0  # the table (a plane)
+    tilt = np.abs(axes[2])
+    k = int(np.argmax(tilt))
+    if abs(axes[2, k]) > FLAT_COS:
+        return "sphere", FLAT_RADIUS_MM, 0.0
+    flat = tilt < FLAT_SIN  # axes lying in the gel's plane
+    if flat.any():  # an edge along that axis
+        e = axes[:, int(np.argmax(flat))]
+        return "box_edge", EDGE_RADIUS_MM, _line_angle(e)
+    return "sphere", CORNER_RADIUS_MM, 0.0
 
 
 def pad_contacts(
@@ -133,76 +166,116 @@ def pad_contacts(
     (``SensorModel.solve``); without, the pad's physical size (:data:`PAD_HALF`) and zero.
     """
     m, d = world.model, world.data
-    compliance = {g: o.compliance for g, o in world.geom_object.items()}
-    pads = [m.geom(f"pad_{s}").id for s in PADS]
-    hits: list[list[tuple]] = [[], []]
-    f6 = np.zeros(6)
-    con = d.contact
-    pairs = con.geom[: d.ncon]  # (ncon, 2) geom ids: only the pads' contacts are read one by one
-    for i in np.flatnonzero(np.isin(pairs, pads).any(axis=1)).tolist():
-        g1, g2 = int(pairs[i, 0]), int(pairs[i, 1])
-        mujoco.mj_contactForce(m, d, i, f6)
-        frame = con.frame[i].reshape(3, 3)  # rows: normal (geom1 -> geom2), two tangents
-        on_geom2 = f6[:3] @ frame
-        for k, pad in enumerate(pads):
-            if pad not in (g1, g2):
+    pads = world.pad_geoms
+    hits: list[list[list]] = [[[] for _ in range(6)], [[] for _ in range(6)]]
+    ncon = d.ncon
+    if ncon:
+        con = d.contact
+        pairs = con.geom[:ncon].tolist()  # geom ids: only the pads' contacts are read one by one
+        frames, positions, dists = con.frame, con.pos, con.dist
+        left, right = pads
+        f6 = np.zeros(6)
+        for i, (g1, g2) in enumerate(pairs):
+            if g1 != left and g1 != right and g2 != left and g2 != right:
                 continue
-            other = g2 if pad == g1 else g1
-            # the load the object puts on the pad: the reaction of the pad's push on it
-            sign = -1.0 if pad == g1 else 1.0
-            spin = sign * f6[3] * frame[0]  # torsional friction, about the normal
-            hits[k].append((other, con.pos[i].copy(), sign * on_geom2, spin, -con.dist[i], f6[0]))
+            mujoco.mj_contactForce(m, d, i, f6)
+            frame = frames[i].reshape(3, 3)  # rows: normal (geom1 -> geom2), two tangents
+            on_geom2 = f6[:3] @ frame
+            for k, pad in enumerate(pads):
+                if pad != g1 and pad != g2:
+                    continue
+                # the load the object puts on the pad: the reaction of the pad's push on it
+                sign = -1.0 if pad == g1 else 1.0
+                spin = sign * f6[3] * frame[0]  # torsional friction, about the normal
+                h = hits[k]
+                h[0].append(g2 if pad == g1 else g1)
+                h[1].append(positions[i].tolist())
+                h[2].append((sign * on_geom2).tolist())
+                h[3].append(spin.tolist())
+                h[4].append(-dists[i])
+                h[5].append(f6[0])
     out = []
-    for k, side in enumerate(PADS):
+    for k in range(2):
         model = models[k] if models is not None else None
-        out.append(_pad(m, d, side, pads[k], hits[k], compliance, model))
+        out.append(_pad(m, d, world, k, hits[k], model))
     return out[0], out[1]
 
 
-def _pad(m, d, side, pad_geom, hits, compliance, model: SensorModel | None) -> PadContact:
-    if not hits:
+def _pad(m, d, world: World, k: int, hits: list[list], model: SensorModel | None) -> PadContact:
+    """Pad ``k``'s contact from its hits: per point, the object geom, position (3,) m, load on
+    the gel (3,) N and torsional load (3,) N m (world), depth m and MuJoCo's normal force N."""
+    geom_list = hits[0]
+    n = len(geom_list)
+    if not n:
         return PadContact()
-    site = d.site(f"pad_{side}")
-    origin, rot = site.xpos.copy(), site.xmat.reshape(3, 3).copy()  # columns u, v, w
-    pos = np.array([h[1] for h in hits])
-    forces = np.array([h[2] for h in hits])
-    spins = np.array([h[3] for h in hits])
-    depths = np.array([h[4] for h in hits])
-    fn = np.array([max(h[5], 0.0) for h in hits])
-    weight = fn / fn.sum() if fn.sum() > 0 else np.full(len(hits), 1.0 / len(hits))
-    centre = weight @ pos
+    forces = np.array(hits[2])
+    site = world.pad_sites[k]
+    rot = d.site_xmat[site].reshape(3, 3).copy()  # columns u, v, w
     local_force = forces.sum(0) @ rot  # (F_u, F_v, F_w)
     if local_force[2] <= 0:  # points that press nothing into the gel: no contact, no imprint
         return PadContact()
-    # about w: the points' forces about the centre and their torsional friction
-    torque = float((_cross(pos - centre, forces) + spins).sum(0) @ rot[:, 2]) * 1e3
+    origin = d.site_xpos[site].copy()
+    pos = np.array(hits[1])
+    spins = np.array(hits[3])
+    depths = np.array(hits[4])
+    fn = np.array([max(f, 0.0) for f in hits[5]])
+    total = fn.sum()
+    weight = fn / total if total > 0 else np.full(n, 1.0 / n)
+    centre = weight @ pos
     normal = rot[:, 2]
-    geoms = np.array([h[0] for h in hits])
-    pad_spin, pad_vel = _velocity(m, d, pad_geom, pos)
-    rel, spin = -pad_vel, np.full(len(hits), -float(pad_spin @ normal))
-    for geom in np.unique(geoms):
-        mine = geoms == geom
-        w, v = _velocity(m, d, int(geom), pos[mine])
-        rel[mine] += v
-        spin[mine] += w @ normal
+    rows = (hits[1], hits[2], hits[3])  # points, loads, torsional loads: lists of (3,) rows
+    # about w: the points' forces about the centre and their torsional friction
+    torque = float(_moment(rows[0], centre.tolist(), rows[1], rows[2]) @ normal) * 1e3
+    touching = list(dict.fromkeys(geom_list))  # each touching geom once, in order
+    if len(touching) == 1:  # one geom (the common case): its points are all the points
+        masks = [None]
+        pad_spin, pad_rows = _vel(m, d, world.pad_geoms[k], rows[0])
+        w, obj_rows = _vel(m, d, touching[0], rows[0])
+        pairs = zip(obj_rows, pad_rows, strict=True)
+        # the object's velocity relative to the pad's, at each point
+        rel = np.array([(o0 - p0, o1 - p1, o2 - p2) for (o0, o1, o2), (p0, p1, p2) in pairs])
+        spin = np.full(n, -float(pad_spin @ normal) + float(w @ normal))
+    else:
+        pad_spin, pad_vel = _velocity(m, d, world.pad_geoms[k], pos)
+        rel, spin = -pad_vel, np.full(n, -float(pad_spin @ normal))
+        geoms = np.array(geom_list)
+        masks = [geoms == geom for geom in touching]
+        for geom, mine in zip(touching, masks, strict=True):
+            w, v = _velocity(m, d, geom, pos[mine])
+            rel[mine] += v
+            spin[mine] += w @ normal
     # sliding over the gel, and turning on it (felt over the contact patch's radius)
-    sliding = np.linalg.norm(rel - np.outer(rel @ normal, normal), axis=1)
+    off = rel - (rel @ normal)[:, None] * normal
+    sliding = np.sqrt(np.add.reduce(off * off, axis=1))  # np.linalg.norm's arithmetic
     slip_speed = float(weight @ np.hypot(sliding, spin * PATCH_RADIUS))
-    uv_mm = (centre - origin) @ rot[:, :2] * 1e3
+    in_plane = rot[:, :2]
+    uv_mm = (centre - origin) @ in_plane * 1e3
     half = model.half_extent if model is not None else (PAD_HALF[0] * 1e3, PAD_HALF[1] * 1e3)
-    center_uv = tuple(float(np.clip(uv_mm[j] / (2 * half[j]) + 0.5, 0.0, 1.0)) for j in (0, 1))
+    center_uv = (
+        float(_clip(uv_mm[0] / (2 * half[0]) + 0.5, 0.0, 1.0)),
+        float(_clip(uv_mm[1] / (2 * half[1]) + 0.5, 0.0, 1.0)),
+    )
+    deepest = float(depths.max())
+    objects = world.geom_object
     contacts = []
-    for geom in dict.fromkeys(geoms.tolist()):  # each touching geom once, in order
-        mine = geoms == geom
-        c_w = weight[mine] / max(weight[mine].sum(), 1e-12)
-        g_world = c_w @ pos[mine]
-        g_centre = (g_world - origin) @ rot[:, :2] * 1e3
-        g_force = forces[mine].sum(0) @ rot
-        g_torque = float((_cross(pos[mine] - g_world, forces[mine]) + spins[mine]).sum(0) @ normal)
-        g_torque *= 1e3
-        comp = compliance.get(geom, 0.0)
+    for geom, mine in zip(touching, masks, strict=True):
+        if mine is None:
+            g_weight, g_pos, g_forces, g_spins = weight, pos, forces, spins
+            g_force, depth = local_force, deepest * 1e3
+        else:
+            g_weight, g_pos, g_forces, g_spins = weight[mine], pos[mine], forces[mine], spins[mine]
+            g_force, depth = g_forces.sum(0) @ rot, float(depths[mine].max()) * 1e3
+        c_w = g_weight / max(g_weight.sum(), 1e-12)
+        g_world = c_w @ g_pos
+        g_centre = (g_world - origin) @ in_plane * 1e3
+        if mine is None:
+            g_moment = _moment(rows[0], g_world.tolist(), rows[1], rows[2])
+        else:
+            g_moment = (_cross(g_pos - g_world, g_forces) + g_spins).sum(0)
+        g_torque = float(g_moment @ normal) * 1e3
+        o = objects.get(geom)
+        comp = o.compliance if o is not None else 0.0
         shape, radius, angle = _shape(m, d, geom, rot, comp)
-        depth = float(depths[mine].max()) * 1e3
         contacts.append(
             Contact(
                 shape=shape,
@@ -230,8 +303,8 @@ def _pad(m, d, side, pad_geom, hits, compliance, model: SensorModel | None) -> P
     return PadContact(
         contacts=contacts,
         state=state,
-        penetration_m=float(depths.max()),
+        penetration_m=deepest,
         slip_speed=slip_speed,
         torque_nmm=torque,
-        points=len(hits),
+        points=n,
     )

@@ -80,6 +80,7 @@ class World:
       spec: the :class:`~exumi_jax.sim.physics.scene.SceneSpec` it was built from.
       geom_object: MuJoCo geom id -> the :class:`ObjectSpec` it belongs to.
       rng: ``np.random.default_rng(seed)``, for the caller's sensor and camera noise.
+      pad_geoms, pad_sites: the ``(left, right)`` gels' geom ids and image-frame site ids.
       time: simulated seconds since the reset.
     """
 
@@ -115,6 +116,9 @@ class World:
         }
         mujoco.mj_resetData(m, d)
         self.rng = np.random.default_rng(seed)
+        # the ids the per-frame readers use, looked up once per episode
+        self.pad_geoms = (m.geom("pad_left").id, m.geom("pad_right").id)
+        self.pad_sites = (m.site("pad_left").id, m.site("pad_right").id)
         self._wrist = m.joint("wrist").qposadr[0]
         self._fingers = (m.joint("finger_left").qposadr[0], m.joint("finger_right").qposadr[0])
         pos = np.asarray(tcp_pos, np.float64)
@@ -192,15 +196,21 @@ class World:
         w1 = float(np.clip(width, 0.0, W_MAX))
         turn = np.zeros(3)
         mujoco.mju_subQuat(turn, q1, q0)  # q1 = q0 * exp(turn): local-frame rotation vector
-        quat = np.zeros(4)
-        for k in range(1, n + 1):
-            s = k / n
-            quat[:] = q0
-            mujoco.mju_quatIntegrate(quat, turn, s)
-            d.mocap_pos[0] = p0 + s * (p1 - p0)
-            d.mocap_quat[0] = quat
-            d.ctrl[:] = (w0 + s * (w1 - w0)) / 2
-            mujoco.mj_step(m, d)
+        # every physics step's targets first (s = k / n, k = 1 .. n), then only the steps
+        s = np.arange(1, n + 1) / n
+        pos = p0 + s[:, None] * (p1 - p0)
+        ctrl = ((w0 + s * (w1 - w0)) / 2).tolist()
+        quat = np.empty((n, 4))
+        quat[:] = q0
+        integrate = mujoco.mju_quatIntegrate
+        for k, sk in enumerate(s.tolist()):
+            integrate(quat[k], turn, sk)
+        mocap_pos, mocap_quat, actuators, step = d.mocap_pos, d.mocap_quat, d.ctrl, mujoco.mj_step
+        for k in range(n):
+            mocap_pos[0] = pos[k]
+            mocap_quat[0] = quat[k]
+            actuators[:] = ctrl[k]
+            step(m, d)
 
     def camera(self, size: int, rng: np.random.Generator | None = None) -> np.ndarray:
         """The wrist camera's view ``(size, size, 3)`` uint8 RGB, rendered by MuJoCo (OpenGL:
