@@ -15,6 +15,7 @@ Frames (docs/design.md units, metres):
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cache, cached_property
 
 import cv2
 import numpy as np
@@ -25,6 +26,32 @@ OBJECT_KINDS = ("sphere", "cylinder", "box_edge", "soft_ball", "fabric")
 CAMERA_IN_TCP = np.array([0.0, -0.080, -0.10365])
 FINGER_LENGTH = 0.07  # m, visible finger behind the pad
 PAD_HALF = (0.0122, 0.0092)  # m, half extent of a 9DTact pad along (z, y) of the TCP frame
+
+# a prism's 8 corners in units of its half extents, x slowest; the odd rows are its +z face
+_CORNER_SIGNS = np.array(
+    [(sx, sy, sz) for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], float
+)
+_TOP_FACE = [1, 3, 5, 7]
+_WEAVE = np.linspace(0.1, 0.9, 7)  # where the fabric's stripes cross its top face
+# the fingers, TCP frame: each finger's box (x in, x out) x (y) x (z) and its pad (y) x (z)
+_FINGER_YZ = np.array(
+    [(y, z) for y in (-PAD_HALF[1], PAD_HALF[1]) for z in (-FINGER_LENGTH, PAD_HALF[0])]
+)
+_PAD_YZ = np.array(
+    [(y, z) for y in (-PAD_HALF[1], PAD_HALF[1]) for z in (-PAD_HALF[0], PAD_HALF[0])]
+)
+
+
+@cache
+def _table_shade() -> np.ndarray:
+    """The table texture's shading ``(480, 480)`` float64, in [0.7, 1.15]: a checker of 16 px
+    tiles with grain. It is the same for every camera; each multiplies it by its tile colour."""
+    ii, jj = np.indices((480, 480))
+    check = (((ii // 16) + (jj // 16)) % 2).astype(np.float32)
+    grain = 0.15 * np.sin(jj / 3.0 + 2.0 * np.sin(ii / 17.0))
+    shade = 0.85 + 0.15 * check + grain
+    shade.flags.writeable = False
+    return shade
 
 
 @dataclass
@@ -43,6 +70,17 @@ class SceneObject:
     kind: str
     extent: np.ndarray
     colour: tuple[int, int, int]
+
+    # what every draw needs, worked out at the first (a SceneObject is not changed once drawn)
+    @cached_property
+    def corners(self) -> np.ndarray:
+        """The prism's 8 corners ``(8, 3)`` m, object frame (x slowest, the odd rows ``+z``)."""
+        return _CORNER_SIGNS * np.asarray(self.extent, np.float64)
+
+    @cached_property
+    def shades(self) -> tuple[tuple[int, int, int], tuple[int, int, int]]:
+        """``(lit, dark)`` RGB, 0-255 each: the colour and the rest drawn at 60 %."""
+        return tuple(int(c) for c in self.colour), tuple(int(c * 0.6) for c in self.colour)
 
 
 class WristCamera:
@@ -63,22 +101,25 @@ class WristCamera:
         # table texture: a checker of 4 cm tiles with grain, 1.2 m square
         n, self.tex_extent = 480, 0.6
         tile = rng.integers(60, 200, size=3)
-        ii, jj = np.indices((n, n))
-        check = (((ii // 16) + (jj // 16)) % 2).astype(np.float32)
-        grain = 0.15 * np.sin(jj / 3.0 + 2.0 * np.sin(ii / 17.0))
-        shade = 0.85 + 0.15 * check + grain
-        self.texture = np.clip(shade[..., None] * tile[None, None, :], 0, 255).astype(np.uint8)
+        # shade * tile stays inside (0, 255), so each plane truncates to uint8 as it is
+        shade = _table_shade()
+        self.texture = cv2.merge([(shade * t).astype(np.uint8) for t in tile])
         self.wall = np.array(rng.integers(90, 220, size=3), dtype=np.float64)
+        self._wall_rgb = tuple(self.wall.tolist())
         px = 2 * self.tex_extent / n
         self.tex_to_world = np.array(
             [[px, 0, -self.tex_extent], [0, px, -self.tex_extent], [0, 0, 1.0]]
         )
         self.u = np.arange(self.w, dtype=np.float64)[None, :]
         self.v = np.arange(self.h, dtype=np.float64)[:, None]
+        self._corner_u = np.array([0.0, self.w - 1, 0.0, self.w - 1])
+        self._corner_v = np.array([0.0, 0.0, self.h - 1, self.h - 1])
+        self._fingers: tuple[float, list] | None = None  # (width, its polygons) of the last draw
 
     def _project(self, pts_cam: np.ndarray) -> np.ndarray | None:
+        """Pixel ``(N, 2)`` of camera-frame points ``(N, 3)`` m; None if one is not in front."""
         pts = np.asarray(pts_cam, np.float64).reshape(-1, 3)
-        if np.any(pts[:, 2] < 0.01):
+        if pts[:, 2].min() < 0.01:
             return None
         uv = (self.K @ (pts / pts[:, 2:3]).T).T[:, :2]
         return uv
@@ -105,33 +146,37 @@ class WristCamera:
         r_cw = r_wc.T
         t_cw = -r_cw @ t_wc
         # table through the homography of z = 0
-        hom = self.K @ np.column_stack([r_cw[:, 0], r_cw[:, 1], t_cw]) @ self.tex_to_world
+        plane = np.empty((3, 3))  # the columns r_cw[:, 0], r_cw[:, 1], t_cw
+        plane[:, :2] = r_cw[:, :2]
+        plane[:, 2] = t_cw
+        hom = self.K @ plane @ self.tex_to_world
         img = cv2.warpPerspective(
             self.texture,
             hom,
             (self.w, self.h),
             flags=cv2.INTER_LINEAR,
             borderMode=cv2.BORDER_CONSTANT,
-            borderValue=tuple(self.wall.tolist()),
+            borderValue=self._wall_rgb,
         )
         # pixels whose ray does not hit the table in front of the camera show the wall
         a, b, c = (r_wc @ self.Kinv)[2]  # world-z of the ray through (u, v): linear in u, v
-        behind = a * self.u + b * self.v + c >= -1e-6
-        if behind.any():
+        # (rounded, still monotone in u and in v: the image's largest is at one of its corners)
+        if (a * self._corner_u + b * self._corner_v + c >= -1e-6).any():
+            behind = a * self.u + b * self.v + c >= -1e-6
             img[behind] = self.wall.astype(np.uint8)
         for other, pos, rot in extras:
             self._draw_object(img, other, pos, rot, r_cw, t_cw)
         if draw_obj:
             self._draw_object(img, obj, obj_pos, obj_rot, r_cw, t_cw)
         self._draw_fingers(img, width)
-        noisy = img.astype(np.float32) + rng.standard_normal(
-            img.shape, dtype=np.float32
-        ) * np.float32(2.0)
-        return np.clip(noisy, 0, 255).astype(np.uint8)
+        noisy = rng.standard_normal(img.shape, dtype=np.float32)
+        noisy *= np.float32(2.0)
+        noisy += img
+        np.clip(noisy, 0, 255, out=noisy)
+        return noisy.astype(np.uint8)
 
     def _draw_object(self, img, obj, obj_pos, obj_rot, r_cw, t_cw) -> None:
-        colour = tuple(int(c) for c in obj.colour)
-        dark = tuple(int(c * 0.6) for c in obj.colour)
+        colour, dark = obj.shades
         centre_cam = r_cw @ obj_pos + t_cw
         if centre_cam[2] < 0.02:
             return
@@ -152,67 +197,55 @@ class WristCamera:
             )
             return
         # boxes, cylinders (drawn as their bounding prism) and cloth: project the 8 corners
-        ex = obj.extent
-        corners = np.array(
-            [
-                [sx * ex[0], sy * ex[1], sz * ex[2]]
-                for sx in (-1, 1)
-                for sy in (-1, 1)
-                for sz in (-1, 1)
-            ]
-        )
-        world = corners @ obj_rot.T + obj_pos
+        world = obj.corners @ obj_rot.T + obj_pos
         cam = world @ r_cw.T + t_cw
         uv = self._project(cam)
         if uv is None:
             return
         hull = cv2.convexHull(np.round(uv).astype(np.int32))
         cv2.fillConvexPoly(img, hull, dark, cv2.LINE_AA)
-        top = cam[[1, 3, 5, 7]]  # +z face: what the camera looking down sees
-        uvt = self._project(top)
-        if uvt is not None:
-            quad = cv2.convexHull(np.round(uvt).astype(np.int32))
-            cv2.fillConvexPoly(img, quad, colour, cv2.LINE_AA)
-            if obj.kind == "fabric":  # weave stripes
-                for k in np.linspace(0.1, 0.9, 7):
-                    a = uvt[0] + k * (uvt[1] - uvt[0])
-                    b = uvt[2] + k * (uvt[3] - uvt[2])
-                    cv2.line(
-                        img,
-                        tuple(np.round(a).astype(int)),
-                        tuple(np.round(b).astype(int)),
-                        dark,
-                        1,
-                        cv2.LINE_AA,
-                    )
+        uvt = uv[_TOP_FACE]  # +z face (what the camera looking down sees): 4 of the 8 corners
+        quad = cv2.convexHull(np.round(uvt).astype(np.int32))
+        cv2.fillConvexPoly(img, quad, colour, cv2.LINE_AA)
+        if obj.kind == "fabric":  # weave stripes
+            for k in _WEAVE:
+                a = uvt[0] + k * (uvt[1] - uvt[0])
+                b = uvt[2] + k * (uvt[3] - uvt[2])
+                cv2.line(
+                    img,
+                    tuple(np.round(a).astype(int)),
+                    tuple(np.round(b).astype(int)),
+                    dark,
+                    1,
+                    cv2.LINE_AA,
+                )
 
-    def _draw_fingers(self, img, width: float) -> None:
+    def _finger_polygons(self, width: float) -> list[tuple[np.ndarray, tuple[int, int, int]]]:
+        """``(hull (N, 1, 2) int32 px, RGB)`` to fill, in order: each finger, then its pad."""
+        polygons = []
         for side in (-1.0, 1.0):
             x_in = side * width / 2
             x_out = side * (width / 2 + 0.012)
-            pts = []
-            for x in (x_in, x_out):
-                for y in (-PAD_HALF[1], PAD_HALF[1]):
-                    for z in (-FINGER_LENGTH, PAD_HALF[0]):
-                        pts.append(np.array([x, y, z]) - CAMERA_IN_TCP)
-            uv = self._project(np.array(pts))
+            pts = np.empty((8, 3))
+            pts[:4, 0], pts[4:, 0] = x_in, x_out
+            pts[:4, 1:] = pts[4:, 1:] = _FINGER_YZ
+            uv = self._project(pts - CAMERA_IN_TCP)
             if uv is None:
                 continue
-            hull = cv2.convexHull(np.round(uv).astype(np.int32))
-            cv2.fillConvexPoly(img, hull, (45, 45, 50), cv2.LINE_AA)
-            pad = [
-                np.array([x_in, y, z]) - CAMERA_IN_TCP
-                for y in (-PAD_HALF[1], PAD_HALF[1])
-                for z in (-PAD_HALF[0], PAD_HALF[0])
-            ]
-            uvp = self._project(np.array(pad))
+            polygons.append((cv2.convexHull(np.round(uv).astype(np.int32)), (45, 45, 50)))
+            pad = np.empty((4, 3))
+            pad[:, 0], pad[:, 1:] = x_in, _PAD_YZ
+            uvp = self._project(pad - CAMERA_IN_TCP)
             if uvp is not None:
-                cv2.fillConvexPoly(
-                    img,
-                    cv2.convexHull(np.round(uvp).astype(np.int32)),
-                    (200, 200, 190),
-                    cv2.LINE_AA,
-                )
+                polygons.append((cv2.convexHull(np.round(uvp).astype(np.int32)), (200, 200, 190)))
+        return polygons
+
+    def _draw_fingers(self, img, width: float) -> None:
+        # they are fixed in the camera: their polygons change only with the width
+        if self._fingers is None or self._fingers[0] != width:
+            self._fingers = (width, self._finger_polygons(width))
+        for hull, colour in self._fingers[1]:
+            cv2.fillConvexPoly(img, hull, colour, cv2.LINE_AA)
 
 
 def tcp_rotation(yaw: float, tilt: float) -> np.ndarray:

@@ -6,14 +6,20 @@ bounding prisms or discs, the fingers at the commanded width), which costs a thi
 at 32 px on this project's CPUs and the same at 224 px (``benchmarks/physics_world.py``).
 :func:`drawn` turns the world's objects, where MuJoCo has them now, into what the projective
 one draws: per catalogue object its main part (a box, a cylinder, a ball, a knob, a cap) and
-its fixtures (a drawer's tray, a bottle).
+its fixtures (a drawer's tray, a bottle). Which parts and where their poses are in MuJoCo's
+arrays is looked up once per scene; each frame reads only the poses.
 """
 
 from __future__ import annotations
 
+import weakref
+from dataclasses import dataclass
+
+import mujoco
 import numpy as np
 
 from exumi_jax.sim.physics.objects import BOTTLE, NECK, TRAY, ObjectSpec
+from exumi_jax.sim.physics.scene import SceneSpec
 from exumi_jax.sim.physics.world import World
 from exumi_jax.sim.scene import SceneObject
 
@@ -26,38 +32,39 @@ DRAWN_KINDS = {"box": "box_edge", "cylinder": "cylinder", "cylinder_lying": "cyl
 Drawn = tuple[SceneObject, np.ndarray, np.ndarray]
 
 
-def _part(kind: str, extent, rgba, pos: np.ndarray, rot: np.ndarray) -> Drawn:
-    colour = tuple(int(round(255 * c)) for c in rgba[:3])
-    return SceneObject(kind=kind, extent=np.asarray(extent, np.float64), colour=colour), pos, rot
+@dataclass(frozen=True)
+class _Part:
+    """One drawn part and where MuJoCo keeps its pose: the geom ``colour_geom``'s colour, the
+    geom ``pos_geom``'s position, the rotation of the geom (or, ``rot_of_body``, the body)
+    ``rot_id``."""
+
+    kind: str
+    extent: tuple[float, float, float]
+    colour_geom: int
+    pos_geom: int
+    rot_id: int
+    rot_of_body: bool = False
 
 
-def _parts(world: World, o: ObjectSpec) -> list[Drawn]:
-    d = world.data
-    geom = d.geom(o.name)
-    pos, rot = geom.xpos.copy(), geom.xmat.reshape(3, 3).copy()
-    rgba = world.model.geom_rgba[world.model.geom(o.name).id]
+def _parts(world: World, o: ObjectSpec) -> list[_Part]:
+    m = world.model
+    gid = m.geom(o.name).id
     s = o.size
     if o.kind == "box":
-        return [_part("box_edge", s, rgba, pos, rot)]
+        return [_Part("box_edge", s, gid, gid, gid)]
     if o.kind == "sphere":
-        return [_part("soft_ball" if o.compliance > 0 else "sphere", (s[0],) * 3, rgba, pos, rot)]
+        return [_Part("soft_ball" if o.compliance > 0 else "sphere", (s[0],) * 3, gid, gid, gid)]
     if o.kind == "cylinder_lying":  # drawn in its body's frame: the axis along x, the top up
-        body = d.body(o.name)
-        return [_part("cylinder", (s[1], s[0], s[0]), rgba, pos, body.xmat.reshape(3, 3).copy())]
-    main = _part("cylinder", (s[0], s[0], s[1]), rgba, pos, rot)
+        return [_Part("cylinder", (s[1], s[0], s[0]), gid, gid, m.body(o.name).id, True)]
+    main = _Part("cylinder", (s[0], s[0], s[1]), gid, gid, gid)
     if o.kind == "knob":
-        tray = d.geom(f"{o.name}_tray")
-        trgba = world.model.geom_rgba[world.model.geom(f"{o.name}_tray").id]
-        return [_part("box_edge", TRAY, trgba, tray.xpos.copy(), tray.xmat.reshape(3, 3).copy()),
-                main]  # fmt: skip
+        tray = m.geom(f"{o.name}_tray").id
+        return [_Part("box_edge", TRAY, tray, tray, tray), main]
     if o.kind == "cap":
-        bottle = d.geom(f"{o.name}_bottle")
-        brgba = world.model.geom_rgba[world.model.geom(f"{o.name}_bottle").id]
-        brot = bottle.xmat.reshape(3, 3).copy()
-        neck = d.geom(f"{o.name}_neck").xpos.copy()
+        bottle, neck = m.geom(f"{o.name}_bottle").id, m.geom(f"{o.name}_neck").id
         return [
-            _part("cylinder", (BOTTLE[0], BOTTLE[0], BOTTLE[1]), brgba, bottle.xpos.copy(), brot),
-            _part("cylinder", (0.8 * s[0], 0.8 * s[0], NECK), brgba, neck, brot),
+            _Part("cylinder", (BOTTLE[0], BOTTLE[0], BOTTLE[1]), bottle, bottle, bottle),
+            _Part("cylinder", (0.8 * s[0], 0.8 * s[0], NECK), bottle, neck, bottle),
             main,
         ]
     if o.kind in ("cylinder",):
@@ -65,11 +72,55 @@ def _parts(world: World, o: ObjectSpec) -> list[Drawn]:
     raise ValueError(f"the projective camera does not draw a {o.kind!r}")
 
 
+@dataclass(frozen=True)
+class _Layout:
+    """A scene's parts, their objects made once (the camera caches what it works out on each)
+    for the scene ``spec`` compiled into ``model`` with the part colours ``rgba`` (bytes of
+    ``model.geom_rgba[colour_geoms]``)."""
+
+    spec: SceneSpec
+    model: mujoco.MjModel
+    colour_geoms: np.ndarray
+    rgba: bytes
+    parts: tuple[tuple[SceneObject, _Part], ...]
+
+
+# per world its scene's layout; a new scene (or a task recolouring a geom) makes a new one
+_LAYOUTS: weakref.WeakKeyDictionary[World, _Layout] = weakref.WeakKeyDictionary()
+
+
+def _layout(world: World) -> _Layout:
+    m = world.model
+    layout = _LAYOUTS.get(world)
+    if (
+        layout is not None
+        and layout.spec is world.spec
+        and layout.model is m
+        and m.geom_rgba[layout.colour_geoms].tobytes() == layout.rgba
+    ):
+        return layout
+    parts = [p for o in world.spec.objects for p in _parts(world, o)]
+    if not parts:
+        raise ValueError("the world has no object to draw")
+    objects = []
+    for p in parts:
+        colour = tuple(int(round(255 * c)) for c in m.geom_rgba[p.colour_geom][:3])
+        objects.append((SceneObject(p.kind, np.asarray(p.extent, np.float64), colour), p))
+    colour_geoms = np.array([p.colour_geom for p in parts])
+    layout = _Layout(
+        world.spec, m, colour_geoms, m.geom_rgba[colour_geoms].tobytes(), tuple(objects)
+    )
+    _LAYOUTS[world] = layout
+    return layout
+
+
 def drawn(world: World) -> tuple[Drawn, tuple[Drawn, ...]]:
     """``(main, extras)`` for ``WristCamera.render(..., obj, obj_pos, obj_rot, extras=extras)``:
     the last object's last part is ``main`` (drawn on top), everything else, in the world's
     order, the ``extras``. Each is ``(SceneObject, pos (3,) m, rot (3, 3))``, world frame."""
-    parts = [p for o in world.spec.objects for p in _parts(world, o)]
-    if not parts:
-        raise ValueError("the world has no object to draw")
-    return parts[-1], tuple(parts[:-1])
+    d = world.data
+    out = []
+    for obj, p in _layout(world).parts:
+        rot = (d.xmat if p.rot_of_body else d.geom_xmat)[p.rot_id]
+        out.append((obj, d.geom_xpos[p.pos_geom].copy(), rot.reshape(3, 3).copy()))
+    return out[-1], tuple(out[:-1])
