@@ -141,3 +141,23 @@ def test_mirrored_sensor_reference(calib):
     left = SensorModel(calib, (20, 27))
     right = SensorModel(calib, (20, 27), mirror=True)
     np.testing.assert_array_equal(left.reference()[:, ::-1], right.reference())
+
+
+def test_a_solve_is_reused_only_for_the_same_contact_and_a_contact_cannot_change(calib):
+    import dataclasses
+
+    model = SensorModel(calib, (46, 61))
+    fresh = SensorModel(calib, (46, 61))
+    c = Contact("sphere", np.array([1.0, -0.5]), 0.8, 4.0, tangential_n=np.array([0.3, 0.0]))
+    assert c.center_mm == (1.0, -0.5) and type(c.tangential_n[0]) is float
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        c.penetration_mm = 1.5
+    depth, state = model.solve(c)
+    again, _ = model.solve(c)
+    assert again is depth  # the render's solve of the pad reader's contact
+    # an equal but new contact and a changed one are solved afresh, as a new model would
+    for other in (dataclasses.replace(c), dataclasses.replace(c, penetration_mm=1.2)):
+        got, st = model.solve(other)
+        want, wst = fresh.solve(other)
+        assert got is not depth and np.array_equal(got, want) and st == wst
+    assert model.solve(dataclasses.replace(c, penetration_mm=1.2))[1].normal_n > state.normal_n
