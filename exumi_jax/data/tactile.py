@@ -32,6 +32,7 @@ __all__ = [
     "is_active",
     "darkening_to_depth",
     "depth_to_darkening",
+    "darkening_table",
     "contact_center",
     "combine",
 ]
@@ -201,11 +202,17 @@ def depth_to_darkening(depth_mm: np.ndarray, pixel_to_depth: np.ndarray) -> np.n
     Depths up to the table's first entry (the sensor's noise floor) give no darkening; beyond
     the last entry it saturates at ``K - 1`` grey levels, as the real sensor does.
     """
-    depth = np.asarray(depth_mm, dtype=np.float64)
+    xp, fp = darkening_table(pixel_to_depth)
+    return np.interp(np.asarray(depth_mm, dtype=np.float64), xp, fp, left=0.0)
+
+
+def darkening_table(pixel_to_depth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(depths (K,) mm, darkenings (K,) grey levels)``: the lookup of
+    :func:`depth_to_darkening`, for a caller that applies it to many frames."""
     p2d = np.asarray(pixel_to_depth, np.float64)
     # strictly increasing abscissa for interp (the real table has near-equal neighbours)
     xp = np.maximum.accumulate(p2d + np.arange(len(p2d)) * 1e-9)
-    return np.interp(depth, xp, np.arange(len(p2d), dtype=np.float64), left=0.0)
+    return xp, np.arange(len(p2d), dtype=np.float64)
 
 
 def contact_center(

@@ -32,7 +32,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from exumi_jax.data.tactile import TactileCalibration
+from exumi_jax.data.tactile import TactileCalibration, darkening_table
 
 __all__ = ["SHAPES", "Contact", "ContactState", "SensorModel", "GelParams"]
 
@@ -171,10 +171,7 @@ class SensorModel:
         u = (np.arange(w, dtype=np.float32) - (w - 1) / 2) * self.mm_col
         self.vv, self.uu = np.meshgrid(v, u, indexing="ij")
         self._memo: list[tuple] = []  # (contact, what _solve gave), newest first
-        # depth_to_darkening's interpolation table (the same arithmetic, built once)
-        p2d = np.asarray(self.calib.pixel_to_depth, np.float64)
-        self._dark_xp = np.maximum.accumulate(p2d + np.arange(len(p2d)) * 1e-9)
-        self._dark_fp = np.arange(len(p2d), dtype=np.float64)
+        self._dark_xp, self._dark_fp = darkening_table(self.calib.pixel_to_depth)
 
     # ------------------------------------------------------------------ geometry
     def _profile(self, c: Contact, du: np.ndarray, dv: np.ndarray) -> np.ndarray:
@@ -322,7 +319,7 @@ class SensorModel:
     def intensity_change(self, depth: np.ndarray) -> np.ndarray:
         """Grey-level change (negative = darker) caused by an indentation map (mm)."""
         depth = self._blur(depth.astype(np.float32), self.gel.spread_mm)
-        # depth_to_darkening's lookup with its table built once (the model's __post_init__)
+        # depth_to_darkening with its table built once
         dark = np.interp(depth.astype(np.float64), self._dark_xp, self._dark_fp, left=0.0)
         dark = dark.astype(np.float32)
         wide = self._blur(depth, self.gel.rim_sigma_mm)
